@@ -1,0 +1,1 @@
+"""Preprocessing, the paper's model zoo, datasets, training, evaluation and the streaming estimator."""

@@ -1,0 +1,1 @@
+"""The simulated rig: one physical world and wire-level servers for each device."""

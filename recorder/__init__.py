@@ -1,0 +1,1 @@
+"""Synchronisation, force transforms, and the HDF5 experiment writer and reader."""
