@@ -78,8 +78,25 @@ def run_one(name: str, rest: list[str], write: bool, doc: Path) -> str:
     return body
 
 
+def _own_options(args: argparse.Namespace) -> list[str]:
+    """--write and --doc may come after NAME too (`rig bench hexapod --write`); take them out."""
+    rest, out = list(args.rest), []
+    while rest:
+        item = rest.pop(0)
+        if item == "--write":
+            args.write = True
+        elif item == "--doc" and rest:
+            args.doc = Path(rest.pop(0))
+        elif item.startswith("--doc="):
+            args.doc = Path(item.split("=", 1)[1])
+        else:
+            out.append(item)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    rest = _own_options(args)
     names = NAMES if args.name == "all" else [args.name]
     for name in names:
-        run_one(name, args.rest if args.name != "all" else [], args.write, args.doc)
+        run_one(name, rest if args.name != "all" else [], args.write, args.doc)
     return 0

@@ -1,0 +1,205 @@
+"""The Net F/T's basic CAN protocol over python-can (socketcan, pcan, virtual, ...).
+
+The box answers each request with one sample, so one thread polls at the configured rate
+(deadline-scheduled) and assembles the answer frames. A sample gets the same WrenchSample as over
+UDP: rdt_sequence is this client's answer counter (1, 2, ...), ft_sequence the box's sample number
+(16-bit in short data, unwrapped here), counts are in 32-bit count units (short data times the
+16-bit scale factors).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+
+from . import codec
+from .calibration import Calibration
+from .stream import Delivery, FTSensorError
+
+
+class CANClient:
+    def __init__(
+        self,
+        *,
+        calibration: Calibration,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int | None = 500000,
+        base_id: int = 1,
+        data: str = "long",
+        rate_hz: float = 500.0,
+        queue_size: int = 20000,
+        stale_periods: int = 25,
+        answer_timeout_s: float | None = None,
+        bus: can.BusABC | None = None,
+    ):
+        if data not in ("long", "short"):
+            raise ValueError(f"data = {data!r}: must be 'long' or 'short'")
+        self.calibration = calibration
+        self.base_id = int(base_id)
+        self.data = data
+        self.rate_hz = float(rate_hz)
+        self.delivery = Delivery(rate_hz, queue_size, stale_periods)
+        # a late answer only delays the next poll; a short timeout would just count it lost
+        self.answer_timeout_s = answer_timeout_s or max(0.9 / rate_hz, 0.02)
+        self.where = f"{interface}:{channel} base 0x{self.base_id:x}"
+        if bus is None:
+            kwargs = {"interface": interface, "channel": channel}
+            if bitrate and interface not in ("virtual",):
+                kwargs["bitrate"] = bitrate
+            try:
+                bus = can.Bus(**kwargs)
+            except (can.CanError, OSError, ValueError, ImportError) as e:
+                raise FTSensorError(f"CAN bus {interface}:{channel}: {e}") from None
+            self._own_bus = True
+        else:
+            self._own_bus = False
+        self.bus = bus
+        self._to_si = calibration.to_si
+        self._scale = tuple(int(s) for s in calibration.scale_factors)
+        self._send_lock = threading.Lock()
+        self._streaming = threading.Event()
+        self._closing = threading.Event()
+        self._first = threading.Event()
+        self._answers = 0
+        self._sample_last16: int | None = None
+        self._sample_unwrapped = 0
+        self.n = {
+            "requests": 0,
+            "timeouts": 0,
+            "foreign_frames": 0,
+            "stale_frames": 0,
+            "send_errors": 0,
+        }
+        self._thread = threading.Thread(target=self._run, name="netft-can", daemon=True)
+        self._thread.start()
+
+    def _send(self, code: int) -> None:
+        msg = can.Message(
+            arbitration_id=self.base_id, data=codec.can_request(code), is_extended_id=False
+        )
+        try:
+            with self._send_lock:
+                self.bus.send(msg)
+        except can.CanError as e:
+            self.n["send_errors"] += 1
+            raise FTSensorError(f"CAN request 0x{code:02x} on {self.where}: {e}") from None
+
+    def start(self, timeout_s: float = 1.0) -> None:
+        self._first.clear()
+        self._answers = 0
+        self._sample_last16 = None
+        self.delivery.reset_stream()
+        self._streaming.set()
+        if not self._first.wait(timeout_s):
+            self._streaming.clear()
+            raise FTSensorError(
+                f"no CAN answer from the Net F/T on {self.where} within {timeout_s} s: "
+                "check the base address (DIP switches), bit rate and that CAN is selected"
+            )
+
+    def stop(self) -> None:
+        self._streaming.clear()
+
+    def bias(self) -> None:
+        self._send(codec.CAN_BIAS)
+
+    def clear_latch(self) -> None:
+        self._send(codec.CAN_CLEAR_LATCH)
+
+    def close(self) -> None:
+        if self._closing.is_set():
+            return
+        self._streaming.clear()
+        self._closing.set()
+        self._thread.join(2.0)
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def counters(self) -> dict:
+        return {
+            **self.delivery.n,
+            **self.n,
+            "lost": self.n["timeouts"],
+            "duplicates": 0,
+            "out_of_order": 0,
+        }
+
+    # --- the polling thread ----------------------------------------------------------------
+
+    def _run(self) -> None:
+        period = 1e9 / self.rate_hz
+        code = codec.CAN_LONG if self.data == "long" else codec.CAN_SHORT
+        offsets = codec.CAN_LONG_OFFSETS if self.data == "long" else codec.CAN_SHORT_OFFSETS
+        deadline = time.monotonic_ns()
+        while not self._closing.is_set():
+            if not self._streaming.is_set():
+                self._streaming.wait(0.05)
+                deadline = time.monotonic_ns()
+                continue
+            try:
+                self._send(code)
+            except FTSensorError:
+                time.sleep(0.01)
+                continue
+            self.n["requests"] += 1
+            frames = self._collect(offsets, time.monotonic() + self.answer_timeout_s)
+            if frames is None:
+                self.n["timeouts"] += 1
+                self.delivery.check_stall()
+            else:
+                self._handle(frames, time.monotonic_ns())
+            deadline += period
+            now = time.monotonic_ns()
+            if deadline < now - 10 * period:  # far behind (a stall): resynchronise, do not burst
+                deadline = now
+            elif deadline > now:
+                time.sleep((deadline - now) / 1e9)
+
+    def _collect(self, offsets, until: float) -> dict[int, bytes] | None:
+        """One whole answer: its frames in order, so a late answer's rest is never mixed in."""
+        frames: dict[int, bytes] = {}
+        while len(frames) < len(offsets):
+            left = until - time.monotonic()
+            if left <= 0:
+                return None
+            msg = self.bus.recv(left)
+            if msg is None:
+                return None
+            off = msg.arbitration_id - self.base_id
+            if msg.is_extended_id or off not in offsets:
+                self.n["foreign_frames"] += 1
+                continue
+            if off == offsets[0]:
+                frames = {}
+            elif off != offsets[len(frames)]:
+                self.n["stale_frames"] += 1
+                continue
+            frames[off] = bytes(msg.data)
+        return frames
+
+    def _handle(self, frames: dict[int, bytes], t_recv_ns: int) -> None:
+        d = self.delivery
+        try:
+            if self.data == "long":
+                counts, status, sample = codec.unpack_can_long(frames)
+            else:
+                c16, status, s16 = codec.unpack_can_short(frames)
+                counts = tuple(c * s for c, s in zip(c16, self._scale, strict=True))
+                if self._sample_last16 is None:
+                    self._sample_unwrapped = s16
+                else:
+                    self._sample_unwrapped += (s16 - self._sample_last16) & 0xFFFF
+                self._sample_last16 = s16
+                sample = self._sample_unwrapped & 0xFFFFFFFF
+        except codec.CodecError:
+            d.n["malformed"] += 1
+            return
+        d.n["received"] += 1
+        self._answers += 1
+        k = self._to_si
+        wrench = tuple(c * f for c, f in zip(counts, k, strict=True))
+        d.deliver(t_recv_ns, self._answers & 0xFFFFFFFF, sample, status, counts, wrench)
+        self._first.set()

@@ -1,0 +1,198 @@
+"""ForceSensor: the one face of the Net F/T for the rest of the stack, whichever transport."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from . import calibration as _cal
+from .calibration import Calibration
+from .codec import decode_status
+from .stream import FTSensorError, WrenchSample
+
+
+class ForceSensor:
+    """A Net F/T over "udp" (RDT) or "can"; context manager (closes on exit).
+
+    calibration: a Calibration, or None to read it as `calibration_source` says ("tcp", "http"
+    or "config", see drivers.ftsensor.calibration.load). Listeners run in the receive thread.
+    """
+
+    def __init__(
+        self,
+        transport: str = "udp",
+        *,
+        host: str = "127.0.0.1",
+        udp_port: int = 49152,
+        tcp_port: int = 49151,
+        http_port: int = 80,
+        calibration: Calibration | None = None,
+        calibration_source: str = "tcp",
+        counts_per_force: float = 1e6,
+        counts_per_torque: float = 1e6,
+        force_unit: str = "N",
+        torque_unit: str = "N-m",
+        rate_hz: float = 500.0,
+        mode: str = "realtime",
+        sample_count: int = 0,
+        queue_size: int = 20000,
+        rcvbuf_bytes: int = 4 << 20,
+        start_retries: int = 10,
+        start_retry_timeout_s: float = 0.1,
+        stale_periods: int = 25,
+        can_interface: str = "socketcan",
+        can_channel: str = "can0",
+        can_bitrate: int | None = 500000,
+        can_base_id: int = 1,
+        can_data: str = "long",
+        can_bus=None,
+        scale_factors=(1, 1, 1, 1, 1, 1),
+    ):
+        if transport not in ("udp", "can"):
+            raise ValueError(f"ftsensor.transport = {transport!r}: must be 'udp' or 'can'")
+        if calibration is None:
+            calibration = _cal.load(
+                {
+                    "calibration": calibration_source,
+                    "host": host,
+                    "tcp_port": tcp_port,
+                    "http_port": http_port,
+                    "counts_per_force": counts_per_force,
+                    "counts_per_torque": counts_per_torque,
+                    "force_unit": force_unit,
+                    "torque_unit": torque_unit,
+                    "scale_factors": tuple(scale_factors),
+                }
+            )
+        self.calibration = calibration
+        self.transport = transport
+        self.rate_hz = float(rate_hz)
+        if transport == "udp":
+            from .udp import RDTClient
+
+            self._client = RDTClient(
+                host,
+                udp_port,
+                calibration=calibration,
+                rate_hz=rate_hz,
+                mode=mode,
+                sample_count=sample_count,
+                queue_size=queue_size,
+                rcvbuf_bytes=rcvbuf_bytes,
+                start_retries=start_retries,
+                start_retry_timeout_s=start_retry_timeout_s,
+                stale_periods=stale_periods,
+            )
+        else:
+            from .can_client import CANClient
+
+            self._client = CANClient(
+                calibration=calibration,
+                interface=can_interface,
+                channel=can_channel,
+                bitrate=can_bitrate,
+                base_id=can_base_id,
+                data=can_data,
+                rate_hz=rate_hz,
+                queue_size=queue_size,
+                stale_periods=stale_periods,
+                bus=can_bus,
+            )
+        self._delivery = self._client.delivery
+
+    @classmethod
+    def from_config(cls, section: dict, **overrides) -> ForceSensor:
+        """From the [ftsensor] section (a plain dict); keyword overrides win (e.g. can_bus)."""
+        s = dict(section)
+        kw = {
+            "transport": s.get("transport", "udp"),
+            "host": s.get("host", "127.0.0.1"),
+            "udp_port": s.get("udp_port", 49152),
+            "tcp_port": s.get("tcp_port", 49151),
+            "http_port": s.get("http_port", 80),
+            "calibration_source": s.get("calibration", "tcp"),
+            "counts_per_force": s.get("counts_per_force", 1e6),
+            "counts_per_torque": s.get("counts_per_torque", 1e6),
+            "force_unit": s.get("force_unit", "N"),
+            "torque_unit": s.get("torque_unit", "N-m"),
+            "rate_hz": s.get("rate_hz", 500.0),
+            "mode": s.get("mode", "realtime"),
+            "queue_size": s.get("queue_size", 20000),
+            "rcvbuf_bytes": s.get("rcvbuf_bytes", 4 << 20),
+            "start_retries": s.get("start_retries", 10),
+            "start_retry_timeout_s": s.get("start_retry_timeout_s", 0.1),
+            "stale_periods": s.get("stale_periods", 25),
+            "can_interface": s.get("can_interface", "socketcan"),
+            "can_channel": s.get("can_channel", "can0"),
+            "can_bitrate": s.get("can_bitrate", 500000),
+            "can_base_id": s.get("can_base_id", 1),
+            "can_data": s.get("can_data", "long"),
+            "scale_factors": s.get("scale_factors", (1, 1, 1, 1, 1, 1)),
+        }
+        kw.update(overrides)
+        return cls(**kw)
+
+    # --- the face --------------------------------------------------------------------------
+
+    def __enter__(self) -> ForceSensor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self) -> None:
+        self._client.start()
+
+    def stop(self) -> None:
+        self._client.stop()
+
+    def bias(self) -> None:
+        """The box's own bias (RDT 0x0042 / CAN 0x04): zero at the current load."""
+        self._client.bias()
+
+    def clear_latch(self) -> None:
+        self._client.clear_latch()
+
+    def close(self) -> None:
+        self._client.close()
+
+    def get(self, timeout: float | None = None) -> WrenchSample | None:
+        return self._delivery.get(timeout)
+
+    def drain(self) -> list[WrenchSample]:
+        return self._delivery.drain()
+
+    def add_listener(self, fn: Callable[[WrenchSample], None]) -> None:
+        """fn(sample) runs in the receive thread for each sample, before it is queued."""
+        self._delivery.listeners.append(fn)
+
+    def add_stall_listener(self, fn: Callable[[dict], None]) -> None:
+        """fn(info) runs in the receive thread when a stall opens ("stall") and ends ("resumed")."""
+        self._delivery.stall_listeners.append(fn)
+
+    @property
+    def counters(self) -> dict:
+        return self._client.counters()
+
+    @property
+    def clock(self):
+        return self._delivery.clock
+
+    @property
+    def stalls(self) -> list[dict]:
+        return list(self._delivery.stalls)
+
+    @property
+    def stalled(self) -> bool:
+        return self._delivery.stalled
+
+    @property
+    def status(self):
+        """The latest record's status word, decoded (saturation, latch, errors, flags)."""
+        return decode_status(self._delivery.last_status)
+
+    def clock_stats(self) -> dict:
+        """The de-jitter fit: offset, rate and residual."""
+        return self._delivery.clock.stats()
+
+
+__all__ = ["ForceSensor", "FTSensorError", "WrenchSample", "Calibration"]

@@ -1,0 +1,211 @@
+"""The FrameGrabber contract every OCT volume source follows (stream, replay, a vendor SDK adapter).
+
+A grabber owns one producer thread. It puts each Volume into a bounded queue (the oldest volume is
+dropped and counted when nobody keeps up: live estimation wants the newest) and hands it to the
+listeners first, in the producer thread, at once (where a stale-stream watchdog or the recorder
+hooks in). Gaps in the device's frame_index are counted as dropped frames, so a lost frame is
+always visible, whoever lost it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from typing import NamedTuple
+
+import numpy as np
+
+log = logging.getLogger("drivers.oct")
+
+
+class Volume(NamedTuple):
+    frame_index: int
+    t_device_ns: int  # acquisition start, device clock
+    t_recv_ns: int  # host monotonic_ns when the whole frame had arrived
+    t_ns: int  # de-jittered host time of the middle of the acquisition window + latency offset
+    data: np.ndarray  # uint16 (32, 32, 430) or as configured; read-only
+
+
+class OCTError(RuntimeError):
+    """An OCT source that cannot deliver (the message names the source and why)."""
+
+
+class OCTConnectionError(OCTError):
+    """The stream could not be opened or was lost."""
+
+
+Listener = Callable[[Volume], None]
+EventListener = Callable[[str, str], None]
+
+
+class FrameGrabber:
+    """Base of all grabbers: queue, listeners, counters, iteration; subclasses run `_produce`.
+
+    Lifecycle: `open()` (context-manager enter) connects or opens the source, `start()` starts the
+    producer thread, `stop()` stops it (queued volumes stay readable), `close()` (exit) releases
+    everything. `get(timeout)` returns the next Volume or None; iteration yields volumes until the
+    grabber is stopped and its queue is empty.
+    """
+
+    def __init__(self, queue_size: int = 240):
+        if queue_size < 1:
+            raise ValueError(f"queue_size = {queue_size}: must be >= 1")
+        self._queue: deque[Volume] = deque()
+        self._queue_size = queue_size
+        self._cond = threading.Condition()
+        self._listeners: list[Listener] = []
+        self._event_listeners: list[EventListener] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_index: int | None = None
+        self.counters: dict[str, int] = {
+            "received": 0,
+            "dropped": 0,
+            "corrupted": 0,
+            "reconnects": 0,
+            "disconnects": 0,
+            "overflow": 0,
+            "resets": 0,
+            "listener_errors": 0,
+        }
+        self.events: deque[tuple[int, str, str]] = deque(maxlen=1000)
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> FrameGrabber:
+        return self
+
+    def start(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10)
+        self._thread = None
+        with self._cond:
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        self.stop()
+
+    def __enter__(self) -> FrameGrabber:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- consumers ---------------------------------------------------------------------------
+    def add_listener(self, fn: Listener) -> None:
+        """fn(volume) runs in the producer thread for every volume, before it is queued."""
+        self._listeners.append(fn)
+
+    def add_event_listener(self, fn: EventListener) -> None:
+        """fn(kind, detail) for disconnects, reconnects, corrupted frames and gaps."""
+        self._event_listeners.append(fn)
+
+    def get(self, timeout: float | None = None) -> Volume | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while not self._queue:
+                if not self.running:
+                    return None
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                self._cond.wait(left if left is not None else 0.5)
+            v = self._queue.popleft()
+            self._cond.notify_all()
+            return v
+
+    def drain(self) -> list[Volume]:
+        with self._cond:
+            out = list(self._queue)
+            self._queue.clear()
+            self._cond.notify_all()
+        return out
+
+    def __iter__(self) -> Iterator[Volume]:
+        while True:
+            v = self.get(timeout=0.5)
+            if v is not None:
+                yield v
+            elif not self.running:
+                with self._cond:
+                    if not self._queue:
+                        return
+
+    # -- producer side -----------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            self._produce()
+        except Exception as e:  # a producer bug must be visible, not a silent dead thread
+            self._event("error", f"{type(e).__name__}: {e}")
+            log.exception("%s producer failed", type(self).__name__)
+
+    def _produce(self) -> None:
+        raise NotImplementedError
+
+    def _wake(self) -> None:
+        """Unblock the producer (subclasses close a socket, set an event, ...)."""
+
+    def _event(self, kind: str, detail: str) -> None:
+        self.events.append((time.monotonic_ns(), kind, detail))
+        level = logging.INFO if kind in ("connected", "reconnected") else logging.WARNING
+        log.log(level, "%s: %s: %s", type(self).__name__, kind, detail)
+        for fn in list(self._event_listeners):
+            try:
+                fn(kind, detail)
+            except Exception:
+                self.counters["listener_errors"] += 1
+
+    def _track_index(self, frame_index: int) -> bool:
+        """Count gaps; a frame_index that goes backwards is a device restart (returns True)."""
+        last = self._last_index
+        self._last_index = frame_index
+        if last is None:
+            return False
+        if frame_index <= last:
+            self.counters["resets"] += 1
+            self._event("reset", f"frame_index {frame_index} after {last}: device restarted")
+            return True
+        gap = frame_index - last - 1
+        if gap:
+            self.counters["dropped"] += gap
+            self._event("gap", f"{gap} frames lost between frame_index {last} and {frame_index}")
+        return False
+
+    def _wait_room(self) -> bool:
+        """Block until the queue has room (offline sources lose nothing); False when stopped."""
+        with self._cond:
+            while len(self._queue) >= self._queue_size:
+                if self._stop.is_set():
+                    return False
+                self._cond.wait(0.1)
+        return not self._stop.is_set()
+
+    def _deliver(self, vol: Volume) -> None:
+        self.counters["received"] += 1
+        for fn in list(self._listeners):
+            try:
+                fn(vol)
+            except Exception:
+                self.counters["listener_errors"] += 1
+                log.exception("OCT listener failed")
+        with self._cond:
+            if len(self._queue) >= self._queue_size:
+                self._queue.popleft()
+                self.counters["overflow"] += 1
+            self._queue.append(vol)
+            self._cond.notify()

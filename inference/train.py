@@ -1,0 +1,288 @@
+"""Training as the original (train_tfdata.py): MSE, Adam (eps 1e-6), batch 8, constant LR, an
+exponential moving average of the weights used for validation and saved, the best checkpoint by
+validation MAE. Resumable (a `<out>.last.pt` state after every epoch and at the end) and
+deterministic for a given seed (the shuffle of epoch e is drawn from seed + e).
+
+Multi-GPU: run under torchrun, e.g. `torchrun --nproc_per_node 4 -m rig.cli train ... --device
+cuda`; each process trains on its DistributedSampler shard with `--batch` samples per step
+(DistributedDataParallel, NCCL on CUDA, gloo on CPU); rank 0 validates and writes checkpoints.
+Batch norm statistics are per process (no SyncBatchNorm), as a single-GPU run with the same
+per-process batch.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+
+from inference import models
+from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
+
+FORMAT = "octforce-checkpoint/1"
+
+
+class EMA:
+    """Shadow weights `s <- d*s + (1-d)*w`, d = min(decay, (1+n)/(10+n)) after n updates (TF's
+    ExponentialMovingAverage with num_updates). Float buffers (BN statistics) are averaged too;
+    integer buffers are copied."""
+
+    def __init__(self, model: nn.Module, decay: float = 0.999) -> None:
+        self.decay = decay
+        self.updates = 0
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def rate(self) -> float:
+        return min(self.decay, (1 + self.updates) / (10 + self.updates))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.rate()
+        for k, v in model.state_dict().items():
+            s = self.shadow[k]
+            if s.dtype.is_floating_point:
+                s.mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                s.copy_(v)
+        self.updates += 1
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "shadow": self.shadow}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.decay, self.updates = state["decay"], state["updates"]
+        self.shadow = {k: v.clone() for k, v in state["shadow"].items()}
+
+    def copy_to(self, model: nn.Module) -> nn.Module:
+        model.load_state_dict(self.shadow)
+        return model
+
+
+@dataclass
+class TrainConfig:
+    data: list[str]
+    model: str
+    out: str
+    p: int = 6
+    f: int = 0
+    epochs: int = 100
+    max_steps: int | None = None
+    batch: int = 8
+    lr: float = 5e-5
+    seed: int = 0
+    device: str = "cpu"
+    val: list[str] = field(default_factory=list)
+    resume: bool = False
+    pseudo: bool = False
+    val_every: int = 1
+    ema: float = 0.999
+    cache_dir: str | None = None
+    workers: int = 0
+    progress: bool = True
+
+
+def state_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.stem + ".last" + (out.suffix or ".pt"))
+
+
+def _dist() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+@torch.no_grad()
+def predict(model: nn.Module, dataset, device="cpu", batch: int = 32) -> tuple[np.ndarray, ...]:
+    """(targets, predictions) in N over a dataset, in its order."""
+    model.eval()
+    ys, ps = [], []
+    for x, y in DataLoader(dataset, batch_size=batch, shuffle=False):
+        ps.append(model(x.to(device)).float().cpu())
+        ys.append(y)
+    if not ys:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return torch.cat(ys).numpy(), torch.cat(ps).numpy()
+
+
+def _set_seed(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def build_checkpoint(cfg: TrainConfig, model_state, rep, prep, train_names, val_names, metrics):
+    """Everything needed to rebuild the estimator, and where its weights came from."""
+    return {
+        "format": FORMAT,
+        "model": cfg.model,
+        "model_args": {"history": cfg.p},
+        "p": cfg.p,
+        "f": cfg.f,
+        "representation": rep,
+        "preprocessing": prep.to_dict(),
+        "train_experiments": train_names,
+        "val_experiments": val_names,
+        "metrics": metrics,
+        "config": asdict(cfg),
+        "world_size": _dist()[1],
+        "state_dict": model_state,
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "torch": torch.__version__,
+    }
+
+
+def load_model(path: str | Path, device: str = "cpu") -> tuple[nn.Module, dict]:
+    """The estimator a checkpoint describes (EMA weights, eval mode) and the checkpoint dict."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a training checkpoint (format {ckpt.get('format')!r})")
+    model = models.build(ckpt["model"], **ckpt["model_args"])
+    model.load_state_dict(ckpt["state_dict"])
+    return model.to(device).eval(), ckpt
+
+
+def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
+    """Train, validate, checkpoint; returns the final metrics (rank 0; other ranks return {})."""
+    if cfg.model not in models.NAMES:
+        raise ValueError(f"unknown model {cfg.model!r}; choose one of {', '.join(models.NAMES)}")
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
+    rank, world = _dist()
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and distributed:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    _set_seed(cfg.seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+    paths = find_experiments(cfg.data)
+    train_paths, val_paths = split(paths, cfg.val)
+    if not train_paths:
+        raise ValueError("no training experiments left after taking out the validation ones")
+    rep = representation_for(models.INPUTS[cfg.model], cfg.pseudo)
+    prep = Preprocessing()
+    train_set = ForceDataset(train_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir)
+    val_set = ForceDataset(val_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir) if val_paths else None
+    if len(train_set) == 0:
+        raise ValueError(f"no training windows with p={cfg.p}, f={cfg.f} in {train_set.names}")
+
+    model = models.build(cfg.model, history=cfg.p).to(device)
+    ema = EMA(model, cfg.ema)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-6)
+    drop_last = len(train_set) >= cfg.batch * world
+    if distributed:
+        sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=cfg.seed,
+                                     drop_last=drop_last)  # fmt: skip
+    steps_per_epoch = max(1, (len(train_set) // world) // cfg.batch if drop_last else 1)
+    total = cfg.epochs * steps_per_epoch
+    if cfg.max_steps is not None:
+        total = min(total, cfg.max_steps)
+
+    start_epoch, step, best, history = 0, 0, math.inf, []
+    spath = state_path(cfg.out)
+    if cfg.resume and spath.exists():
+        st = torch.load(spath, map_location=device, weights_only=False)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        ema.load_state_dict(st["ema"])
+        start_epoch, step, best, history = st["epoch"], st["step"], st["best"], st["history"]
+        log(f"resumed from {spath} at epoch {start_epoch}, step {step}")
+    net = nn.parallel.DistributedDataParallel(model) if distributed else model
+    eval_model = copy.deepcopy(model)
+    loss_fn = nn.MSELoss()
+    train_names, val_names = train_set.names, val_set.names if val_set else []
+    last_val: dict = {}
+
+    def validate(epoch: int) -> dict:
+        nonlocal best
+        ema.copy_to(eval_model)
+        metrics = {"epoch": epoch, "step": step, "ema_updates": ema.updates}
+        if val_set is not None and len(val_set):
+            y, yhat = predict(eval_model, val_set, device)
+            metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
+            metrics["val_mse"] = float(np.mean((yhat - y) ** 2))
+        history.append(metrics)
+        score = metrics.get("val_mae", -float(step))  # no validation set: keep the newest
+        if score < best or val_set is None:
+            best = score if val_set is not None else best
+            ckpt = build_checkpoint(cfg, ema.shadow, rep, prep, train_names, val_names,
+                                    {**metrics, "history": history})  # fmt: skip
+            torch.save(ckpt, cfg.out)
+        return metrics
+
+    def save_state(epoch: int) -> None:
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "ema": ema.state_dict(), "epoch": epoch, "step": step, "best": best,
+                    "history": history}, spath)  # fmt: skip
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    bar = Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+        disable=not cfg.progress or rank != 0,
+    )  # fmt: skip
+    Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+    losses: list[float] = []
+    epoch = start_epoch
+    with bar:
+        task = bar.add_task(cfg.model, total=total, completed=step, info="")
+        while step < total:
+            done_in_epoch = step - epoch * steps_per_epoch
+            if distributed:
+                sampler.set_epoch(epoch)
+                order = sampler
+            else:
+                g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+                order = RandomSampler(train_set, generator=g)
+            loader = DataLoader(train_set, cfg.batch, sampler=order, drop_last=drop_last,
+                                num_workers=cfg.workers)  # fmt: skip
+            net.train()
+            for b, (x, y) in enumerate(loader):
+                if b < done_in_epoch:  # resumed mid-epoch: replay the same order, skip what ran
+                    continue
+                if b >= steps_per_epoch or step >= total:
+                    break
+                opt.zero_grad(set_to_none=True)
+                loss = loss_fn(net(x.to(device)), y.to(device))
+                loss.backward()
+                opt.step()
+                ema.update(model)
+                step += 1
+                losses.append(loss.item())
+                info = f"loss {np.mean(losses[-20:]):.4g}"
+                if "val_mae" in last_val:
+                    info += f"  val MAE {last_val['val_mae'] * 1e3:.1f} mN"
+                bar.update(task, completed=step, info=info)
+            finished_epoch = step >= (epoch + 1) * steps_per_epoch
+            epoch += finished_epoch
+            if rank == 0:
+                if (finished_epoch and epoch % cfg.val_every == 0) or step >= total:
+                    last_val = validate(epoch)
+                    last_val["train_loss"] = float(np.mean(losses[-steps_per_epoch:]))
+                save_state(epoch)
+            if distributed:
+                dist.barrier()
+    result = {"steps": step, "epochs": epoch,
+              "best_val_mae": best if math.isfinite(best) else None, "losses": losses,
+              "train_experiments": train_names, "val_experiments": val_names, **last_val}  # fmt: skip
+    if distributed:
+        dist.destroy_process_group()
+    return result if rank == 0 else {}

@@ -1,0 +1,258 @@
+"""OCTMock: the OCT computer's stream adapter, simulated (docs/oct-stream.md on TCP).
+
+Timing follows a free-running device: frame k is acquired over [start_k, start_k + period] with
+start_k = start_0 + k * period on the DEVICE clock (mocks.clock.DeviceClock: offset and drift), so
+the host sees the device's drift. The surface is rendered at the true host time of the middle of
+the window; t_device_ns is the device clock at acquisition start; the frame is sent when the
+acquisition ends plus one transport delay (clock.delay_ns()). Frames are acquired whether or not
+a client is connected, as on the real device: a client that connects late or reconnects sees the
+gap in frame_index. One client at a time; a new connection replaces the old one.
+
+Faults (constructor `faults=` or thread-safe `set_faults(...)`, each consumed as it acts):
+drop_next=n (skip sending the next n frames), drop_indices={...} (skip those frame indices),
+stall_s=x (the sender freezes for x seconds once; frames queue up and go out late in a burst),
+disconnect=True (send half of the next frame, then close the connection), corrupt_header=n and
+corrupt_payload=n (flip one byte in the header / payload of the next n frames).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+from drivers.oct.protocol import encode_parts
+from mocks.clock import DeviceClock
+from mocks.oct.render import Renderer, Surface
+
+SurfaceProvider = Callable[[int], Surface]
+
+_FAULT_KEYS = (
+    "drop_next",
+    "drop_indices",
+    "stall_s",
+    "disconnect",
+    "corrupt_header",
+    "corrupt_payload",
+)
+
+
+class OCTMock:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        rate_hz: float = 60.0,
+        shape: tuple[int, int, int] = (32, 32, 430),
+        surface_provider: SurfaceProvider | None = None,
+        clock: DeviceClock | None = None,
+        truth=None,
+        seed: int = 0,
+        material: str = "phantom",
+        fov_mm: tuple[float, float, float] = (3.0, 3.0, 3.5),
+        faults: dict | None = None,
+    ):
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz = {rate_hz}: must be > 0")
+        self.host, self.port = host, int(port)
+        self.rate_hz = float(rate_hz)
+        self.shape = tuple(shape)
+        self.material = material
+        self.surface_provider = surface_provider or self._resting_surface
+        self.clock = clock or DeviceClock()
+        self.truth = truth
+        self.renderer = Renderer(self.shape, fov_mm, seed)
+        self.renderer.render(Surface(material=material))  # builds the material now, not in frame 0
+        self._faults: dict = {"drop_indices": set()}
+        self._lock = threading.Lock()
+        if faults:
+            self.set_faults(**faults)
+        self._stop = threading.Event()
+        self._listener: socket.socket | None = None
+        self._client: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        self.stats = {
+            "frames": 0,  # acquired
+            "sent": 0,
+            "dropped": 0,
+            "corrupted_header": 0,
+            "corrupted_payload": 0,
+            "disconnects": 0,
+            "stalls": 0,
+            "late": 0,  # frames sent more than one period after their acquisition ended
+            "no_client": 0,  # acquired while nobody was connected
+            "connections": 0,
+            "send_errors": 0,
+        }
+
+    def _resting_surface(self, t_ns: int) -> Surface:
+        return Surface(material=self.material)
+
+    # -- faults ------------------------------------------------------------------------------
+    def set_faults(self, **faults) -> None:
+        for k in faults:
+            if k not in _FAULT_KEYS:
+                raise ValueError(f"fault {k!r}: must be one of {', '.join(_FAULT_KEYS)}")
+        with self._lock:
+            for k, v in faults.items():
+                if k == "drop_indices":
+                    self._faults["drop_indices"] |= {int(i) for i in v}
+                else:
+                    self._faults[k] = v
+
+    def _take_fault(self, key: str, frame_index: int = -1) -> bool | float:
+        with self._lock:
+            f = self._faults
+            if key == "drop_indices":
+                if frame_index in f["drop_indices"]:
+                    f["drop_indices"].discard(frame_index)
+                    return True
+                return False
+            v = f.get(key)
+            if not v:
+                return False
+            if key in ("stall_s", "disconnect"):
+                f[key] = 0
+                return v
+            f[key] = int(v) - 1
+            return True
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> dict:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        s.listen(2)
+        s.settimeout(0.1)
+        self._listener = s
+        self.port = s.getsockname()[1]
+        for target, name in ((self._accept_loop, "oct-mock-accept"), (self._send_loop, "oct-mock")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return {"tcp": f"{self.host}:{self.port}"}
+
+    @property
+    def url(self) -> str:
+        return f"tcp://{self.host}:{self.port}"
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5)
+        self._threads.clear()
+        for s in (self._listener, self._client):
+            if s is not None:
+                s.close()
+        self._listener = self._client = None
+
+    def __enter__(self) -> OCTMock:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def drop_client(self) -> None:
+        """Close the current connection (the listener stays open for a reconnect)."""
+        with self._lock:
+            c, self._client = self._client, None
+        if c is not None:
+            self.stats["disconnects"] += 1
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            c.close()
+
+    # -- threads -----------------------------------------------------------------------------
+    def _accept_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                c, _ = self._listener.accept()
+            except (TimeoutError, OSError):
+                continue
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+            c.settimeout(2.0)
+            with self._lock:
+                old, self._client = self._client, c
+            self.stats["connections"] += 1
+            if old is not None:
+                old.close()
+
+    def _sleep_until(self, t_host_ns: int) -> bool:
+        """Sleep until a host time; False when stopped meanwhile."""
+        while True:
+            left = t_host_ns - time.monotonic_ns()
+            if left <= 0:
+                return not self._stop.is_set()
+            if self._stop.wait(min(left, 50_000_000) / 1e9):
+                return False
+
+    def _send_loop(self) -> None:
+        clock = self.clock
+        period_dev = 1e9 / self.rate_hz  # the device's own nominal period, device ns
+        dev0 = clock.device_ns(time.monotonic_ns())
+        k = 0
+        while not self._stop.is_set():
+            dev_start = dev0 + int(round(k * period_dev))
+            t_mid = clock.host_ns(dev_start + int(round(period_dev / 2)))
+            t_end = clock.host_ns(dev_start + int(round(period_dev)))
+            surface = self.surface_provider(t_mid)
+            data = self.renderer.render(surface)
+            self.stats["frames"] += 1
+            due = t_end + clock.delay_ns()
+            if not self._sleep_until(due):
+                return
+            stall = self._take_fault("stall_s")
+            if stall:
+                self.stats["stalls"] += 1
+                if self._stop.wait(float(stall)):
+                    return
+            if time.monotonic_ns() - t_end > period_dev:
+                self.stats["late"] += 1
+            self._emit(k, dev_start, t_mid, data)
+            k += 1
+
+    def _emit(self, k: int, dev_start: int, t_mid: int, data) -> None:
+        with self._lock:
+            c = self._client
+        if c is None:
+            self.stats["no_client"] += 1
+            return
+        if self._take_fault("drop_next") or self._take_fault("drop_indices", k):
+            self.stats["dropped"] += 1
+            return
+        head, payload, crc = encode_parts(k, dev_start, data)
+        if self._take_fault("corrupt_header"):
+            head = bytearray(head)
+            head[9] ^= 0xFF  # inside frame_index: only the header CRC can tell
+            self.stats["corrupted_header"] += 1
+        if self._take_fault("corrupt_payload"):
+            payload = bytearray(payload)
+            payload[len(payload) // 2] ^= 0x5A
+            self.stats["corrupted_payload"] += 1
+        if self._take_fault("disconnect"):
+            try:
+                c.sendall(head + bytes(payload[: len(payload) // 2]))
+            except OSError:
+                pass
+            self.drop_client()
+            return
+        t_send = time.monotonic_ns()
+        try:
+            c.sendall(head)
+            c.sendall(payload)
+            c.sendall(crc)
+        except OSError:
+            self.stats["send_errors"] += 1
+            with self._lock:
+                if self._client is c:
+                    self._client = None
+            c.close()
+            return
+        self.stats["sent"] += 1
+        if self.truth is not None:
+            self.truth.oct_sent(t_send, k, t_mid)

@@ -1,0 +1,238 @@
+"""The whole mock rig: one World and every device mock that serves it, on loopback sockets.
+
+The hexapod mock owns the motion; the world turns it into the tip force and the surface dip; the
+Net F/T mock serves that force (plus gravity, bias, drift, noise) and the OCT mock renders that
+surface, each on its own device clock (offset, drift, transport jitter from [mock]) so every
+session through it exercises the stack's synchronisation. A TruthWriter records what really
+happened. `rig mock`, `rig session --mock` and the `mock_rig` pytest fixture all use this.
+
+    MockRig(config, truth_path=None, host="127.0.0.1", ports=None, serial=True, can=None)
+        .start() -> endpoints (the ready-line dict);  .config() -> a Config pointing at them
+        .close();  .world .hexapod .netft .oct .truth (for fault injection in tests)
+    config_overrides(endpoints) -> {section: {key: value}} for Config.replace / rig.config.load
+    start_mock_rig(tmp_dir, overrides=None, serial=False, truth=True, seed=None) -> MockRig
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+# the ports `rig mock` serves on when none are given (a real rig's factory ports where there are)
+DEFAULT_PORTS = {
+    "hexapod": 50000,
+    "netft_udp": 49152,
+    "netft_tcp": 49151,
+    "netft_http": 0,
+    "oct": 50100,
+}
+EPHEMERAL = dict.fromkeys(DEFAULT_PORTS, 0)
+
+
+def config_overrides(endpoints: Mapping[str, Any]) -> dict:
+    """Config overrides that point a session at a running mock rig (its ready line)."""
+
+    def split(hostport: str) -> tuple[str, int]:
+        host, port = hostport.rsplit(":", 1)
+        return host, int(port)
+
+    out: dict[str, dict] = {}
+    hx = endpoints.get("hexapod")
+    if hx:
+        out["hexapod"] = {"url": f"tcp://{hx['tcp']}"}
+    ft = endpoints.get("netft")
+    if ft:
+        host, udp = split(ft["udp"])
+        f = {"host": host, "udp_port": udp}
+        if ft.get("tcp"):
+            f["tcp_port"] = split(ft["tcp"])[1]
+        if ft.get("http"):
+            f["http_port"] = split(ft["http"])[1]
+        out["ftsensor"] = f
+    oct_ = endpoints.get("oct")
+    if oct_:
+        out["oct"] = {"url": f"tcp://{oct_}"}
+    return out
+
+
+def _committed(world: Any):
+    """Causal providers: they read the world's committed history only, never ahead of now.
+
+    Two things break the world's history otherwise. A device mock that asks for a tick time
+    still in the future makes the world commit steps with the pose as it is now; a MOV that
+    arrives before that time then changes the past, and the indentation jumps (tens of um in
+    one step: newton-sized spikes of the rate-dependent force). And a query past the newest
+    committed step makes the world integrate a trial step of a few microseconds, whose rate
+    terms blow any small inconsistency up the same way. So every query is clamped to now and
+    read one world step back, inside committed history; the cost is a lag of at most one step
+    (1 ms at 1 kHz) between a device tick and the state it reports.
+    """
+    import time
+
+    dt = int(world.dt_ns)
+
+    def at(t_ns: int) -> int:
+        t = min(int(t_ns), time.monotonic_ns())
+        world.advance_to(t)
+        return t - dt
+
+    def wrench(t_ns: int):
+        return world.wrench_provider(at(t_ns))
+
+    def surface(t_ns: int):
+        return world.surface_provider(at(t_ns))
+
+    return wrench, surface
+
+
+class MockRig:
+    """Every mock device of one simulated world; close() stops every thread and socket."""
+
+    def __init__(
+        self,
+        config: Any = None,
+        truth_path: str | Path | None = None,
+        host: str = "127.0.0.1",
+        ports: Mapping[str, int] | None = None,
+        serial: bool = True,
+        can: tuple[str, str] | None = None,
+        seed: int | None = None,
+    ):
+        if config is None:
+            from rig.config import load
+
+            config = load()
+        self.cfg = config
+        self.truth_path = Path(truth_path) if truth_path is not None else None
+        self.host = host
+        self.ports = {**EPHEMERAL, **(ports or {})}
+        unknown = set(self.ports) - set(DEFAULT_PORTS)
+        if unknown:
+            raise ValueError(f"MockRig ports {sorted(unknown)}: known are {sorted(DEFAULT_PORTS)}")
+        self.serial = serial
+        self.can = can
+        self.seed = int(config["mock"]["seed"] if seed is None else seed)
+        self.truth: Any = None
+        self.hexapod: Any = None
+        self.world: Any = None
+        self.netft: Any = None
+        self.oct: Any = None
+        self.endpoints: dict | None = None
+
+    def _clock(self, i: int):
+        from mocks.clock import DeviceClock
+
+        m = self.cfg["mock"]
+        return DeviceClock(
+            offset_ns=int(m["clock_offset_ns"][i]),
+            drift_ppm=float(m["clock_drift_ppm"][i]),
+            jitter_ns=int(m["jitter_ns"]),
+            seed=self.seed + 101 * (i + 1),
+        )
+
+    def start(self) -> dict:
+        from mocks.hexapod import HexapodMock
+        from mocks.netft import NetFTMock
+        from mocks.oct import OCTMock
+        from mocks.truth import TruthWriter
+        from mocks.world import World
+
+        cfg, m = self.cfg, self.cfg["mock"]
+        try:
+            if self.truth_path is not None:
+                self.truth_path.parent.mkdir(parents=True, exist_ok=True)
+                self.truth = TruthWriter(self.truth_path)
+            self.hexapod = HexapodMock(
+                host=self.host,
+                tcp_port=self.ports["hexapod"],
+                serial=self.serial,
+                velocity=m["hexapod_velocity"],
+                reference_time_s=m["reference_time_s"],
+                truth=self.truth,
+            )
+            hx = self.hexapod.start()
+            self.world = World(cfg, self.hexapod.pose_at, self.truth, seed=self.seed)
+            self.world.start()
+            wrench, surface = _committed(self.world)
+            ft = cfg["ftsensor"]
+            can_kw = {}
+            if self.can is not None:
+                can_kw = {"can_interface": self.can[0], "can_channel": self.can[1],
+                          "can_base_id": ft["can_base_id"]}  # fmt: skip
+            self.netft = NetFTMock(
+                host=self.host,
+                udp_port=self.ports["netft_udp"],
+                tcp_port=self.ports["netft_tcp"],
+                http_port=self.ports["netft_http"],
+                rate_hz=ft["rate_hz"],
+                counts_per_force=m["netft_counts_per_force"],
+                counts_per_torque=m["netft_counts_per_torque"],
+                noise_n=m["netft_noise_n"],
+                wrench_provider=wrench,
+                clock=self._clock(0),
+                truth=self.truth,
+                seed=self.seed + 1,
+                **can_kw,
+            )
+            ft_ready = self.netft.start()
+            o = cfg["oct"]
+            self.oct = OCTMock(
+                host=self.host,
+                port=self.ports["oct"],
+                rate_hz=m["oct_rate_hz"],
+                shape=tuple(o["shape"]),
+                surface_provider=surface,
+                clock=self._clock(1),
+                truth=self.truth,
+                seed=self.seed + 2,
+                material=m["material"],
+                fov_mm=tuple(o["fov_mm"]),
+            )
+            oct_ready = self.oct.start()
+        except BaseException:
+            self.close()
+            raise
+        self.endpoints = {
+            "ready": True,
+            "hexapod": hx,
+            "netft": ft_ready,
+            "oct": oct_ready["tcp"],
+        }
+        if self.truth_path is not None:
+            self.endpoints["truth"] = str(self.truth_path)
+        return self.endpoints
+
+    def config(self):
+        """The rig config with every device pointed at this mock rig's real endpoints."""
+        if self.endpoints is None:
+            raise RuntimeError("MockRig.config(): start() the mock rig first")
+        return self.cfg.replace(**config_overrides(self.endpoints))
+
+    def close(self) -> None:
+        for name in ("oct", "netft", "world", "hexapod", "truth"):
+            dev = getattr(self, name)
+            if dev is not None:
+                try:
+                    dev.close()
+                finally:
+                    setattr(self, name, None)
+
+    def __enter__(self) -> MockRig:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def start_mock_rig(tmp_dir, overrides=None, serial=False, truth=True, seed=None) -> MockRig:
+    """A started MockRig (default config merged with overrides) with its truth file in tmp_dir;
+    the caller closes it. The `mock_rig` pytest fixture is this with a teardown."""
+    from rig.config import load
+
+    cfg = load(overrides=overrides)
+    path = (Path(tmp_dir) / "truth.h5") if truth else None
+    rig = MockRig(cfg, path, host="127.0.0.1", serial=serial, seed=seed)
+    rig.start()
+    return rig

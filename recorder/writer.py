@@ -1,0 +1,364 @@
+"""The HDF5 experiment file, schema 1 of DESIGN.md, written from ONE thread.
+
+Every dataset exists before the first append (so the file can switch to SWMR mode, and a reader
+or a crash sees a complete layout); rows are buffered per stream and appended in chunks, and the
+file is flushed every `flush_interval_s` (at most 1 s), on every event, and at close: a killed
+writer leaves a file holding everything up to its last flush. Each row is checked before it is
+buffered, so bad input raises a ValueError naming the field and never reaches the file.
+
+    ExperimentWriter(path, *, session_id, experiment_index, rig_config_text, trajectory_json,
+                     software_version, compression="none", flush_interval_s=0.5,
+                     volume_shape=(32, 32, 430), created_utc=None)
+        .append_volume(frame_index, t_ns, t_recv_ns, data)
+        .append_label(force, force_vector, valid)       (in step with the volumes)
+        .append_wrench(t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip)
+        .append_wrenches(...same, as arrays of M rows...)
+        .append_pose(t_ns, pose, target);  .append_poses(t_ns, poses, targets)
+        .event(t_ns, kind, detail);  .set_counters(dict);  .maybe_flush();  .flush()
+        .close(status)   "complete", "stopped: <reason>" or "aborted: <reason>"
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+SCHEMA = 1
+EVENT_DTYPE = np.dtype([("t_ns", "<i8"), ("kind", "S32"), ("detail", "S480")])
+COMPRESSIONS = ("lzf", "gzip", "none", "blosc-lz4", "blosc-zstd")  # blosc-*: needs hdf5plugin
+
+# path -> (dtype, row shape or None for the volume, units, chunk rows)
+ROW_CHUNK = 4096
+LAYOUT: dict[str, tuple[Any, tuple[int, ...] | None, str]] = {
+    "oct/volume": ("u2", None, "counts (OCT intensity), axes x, y, depth"),
+    "oct/t_ns": ("i8", (), "ns"),
+    "oct/t_recv_ns": ("i8", (), "ns"),
+    "oct/frame_index": ("i8", (), "1"),
+    "force/counts": ("i4", (6,), "counts"),
+    "force/status": ("u4", (), "1"),
+    "force/rdt_sequence": ("u4", (), "1"),
+    "force/ft_sequence": ("u4", (), "1"),
+    "force/t_ns": ("i8", (), "ns"),
+    "force/t_recv_ns": ("i8", (), "ns"),
+    "force/wrench": ("f8", (6,), "N,N,N,N*m,N*m,N*m"),
+    "force/tip": ("f8", (3,), "N"),
+    "hexapod/pose": ("f8", (6,), "mm,mm,mm,deg,deg,deg"),
+    "hexapod/t_ns": ("i8", (), "ns"),
+    "hexapod/target": ("f8", (6,), "mm,mm,mm,deg,deg,deg"),
+    "label/force": ("f4", (), "N"),
+    "label/force_vector": ("f4", (3,), "N"),
+    "label/valid": ("?", (), "1"),
+    "events": (EVENT_DTYPE, (), "t_ns: ns"),
+}
+STREAMS = {
+    "volume": ("oct/frame_index", "oct/t_ns", "oct/t_recv_ns", "oct/volume"),
+    "label": ("label/force", "label/force_vector", "label/valid"),
+    "wrench": (
+        "force/t_ns", "force/t_recv_ns", "force/rdt_sequence", "force/ft_sequence",
+        "force/status", "force/counts", "force/wrench", "force/tip",
+    ),
+    "pose": ("hexapod/t_ns", "hexapod/pose", "hexapod/target"),
+    "event": ("events",),
+}  # fmt: skip
+NOTES = {
+    "force/wrench": "sensor frame, SI, bias and tool gravity removed",
+    "force/tip": "needle-tip frame (z along the needle, x from platform x; recorder.transform)",
+    "label/force": "tip force magnitude at each volume's t_ns; NaN where invalid",
+    "oct/t_ns": "de-jittered host time of the middle of the acquisition window",
+}
+
+
+class WriterError(ValueError):
+    """Bad input to the writer; the message names the field, what it got and what it needs."""
+
+
+def _field(name: str, value: Any, shape: tuple[int, ...], kind: str) -> np.ndarray:
+    """Check one value's shape and kind ('i' integer, 'f' real, 'b' bool, 'u2' exact uint16)."""
+    a = np.asarray(value)
+    if a.shape != shape:
+        raise WriterError(f"{name}: shape {a.shape}, expected {shape}")
+    if kind == "u2":
+        if a.dtype != np.uint16:
+            raise WriterError(f"{name}: dtype {a.dtype}, expected uint16")
+    elif kind == "i":
+        if a.dtype.kind not in "iu":
+            raise WriterError(f"{name}: dtype {a.dtype}, expected an integer type")
+    elif kind == "f":
+        if a.dtype.kind not in "iuf":
+            raise WriterError(f"{name}: dtype {a.dtype}, expected a real number type")
+    elif kind == "b" and a.dtype.kind not in "biu":
+        raise WriterError(f"{name}: dtype {a.dtype}, expected bool")
+    return a
+
+
+def _status_ok(status: str) -> bool:
+    return status == "complete" or any(
+        status.startswith(p) and len(status) > len(p) for p in ("stopped: ", "aborted: ")
+    )
+
+
+class ExperimentWriter:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        session_id: str,
+        experiment_index: int,
+        rig_config_text: str,
+        trajectory_json: str | dict,
+        software_version: str,
+        compression: str = "none",
+        flush_interval_s: float = 0.5,
+        volume_shape: tuple[int, ...] = (32, 32, 430),
+        created_utc: str | None = None,
+    ):
+        if compression not in COMPRESSIONS:
+            raise WriterError(f"compression = {compression!r}: must be one of {COMPRESSIONS}")
+        if not 0 < flush_interval_s <= 1.0:
+            raise WriterError(f"flush_interval_s = {flush_interval_s}: must be > 0 and <= 1")
+        self.path = Path(path)
+        self.volume_shape = tuple(int(x) for x in volume_shape)
+        self.flush_interval_s = float(flush_interval_s)
+        if not isinstance(trajectory_json, str):
+            trajectory_json = json.dumps(trajectory_json)
+        comp: dict[str, Any] = {}
+        if compression == "lzf":
+            comp = {"compression": "lzf", "shuffle": True}
+        elif compression == "gzip":
+            comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+        elif compression.startswith("blosc-"):
+            try:
+                import hdf5plugin
+            except ImportError:
+                raise WriterError(
+                    f"compression = {compression!r}: needs the hdf5plugin package (not installed)"
+                ) from None
+            cname = compression.split("-", 1)[1]
+            comp = dict(
+                hdf5plugin.Blosc(
+                    cname=cname,
+                    clevel=1 if cname == "zstd" else 5,
+                    shuffle=hdf5plugin.Blosc.SHUFFLE,
+                )
+            )
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = h5py.File(self.path, "w", libver="latest")
+        self._f = f
+        a = f.attrs
+        a["schema"] = SCHEMA
+        a["created_utc"] = created_utc or _dt.datetime.now(_dt.UTC).isoformat()
+        a["created_monotonic_ns"] = time.monotonic_ns()
+        a["session_id"] = str(session_id)
+        a["experiment_index"] = int(experiment_index)
+        a["software_version"] = str(software_version)
+        a["rig_config"] = str(rig_config_text)
+        a["trajectory"] = trajectory_json
+        a["status"] = "recording"
+        a["counters"] = "{}"
+        a["compression"] = compression
+        self._ds: dict[str, h5py.Dataset] = {}
+        for name, (dtype, shape, units) in LAYOUT.items():
+            if shape is None:
+                row = self.volume_shape
+                chunks = (1, *row)
+                opts = comp
+            else:
+                row = shape
+                chunks = (ROW_CHUNK if name != "events" else 256, *row)
+                opts = {}
+            d = f.create_dataset(
+                name, shape=(0, *row), maxshape=(None, *row), dtype=dtype, chunks=chunks, **opts
+            )
+            d.attrs["units"] = units
+            if name in NOTES:
+                d.attrs["note"] = NOTES[name]
+            self._ds[name] = d
+        f.swmr_mode = True
+        self._buf: dict[str, list] = {name: [] for name in LAYOUT}
+        self._buffered_volumes = 0
+        self._last_flush = time.monotonic()
+        self.rows = {s: 0 for s in STREAMS}
+        self.closed = False
+        self.status = "recording"
+
+    # ------------------------------------------------------------------ appends
+    def _push(self, stream: str, values: dict[str, Any]) -> None:
+        for name, v in values.items():
+            self._buf[name].append(v)
+        self.rows[stream] += 1
+
+    def append_volume(self, frame_index: int, t_ns: int, t_recv_ns: int, data) -> None:
+        self._check_open()
+        d = _field("oct/volume", data, self.volume_shape, "u2")
+        fi = _field("oct/frame_index", frame_index, (), "i")
+        t = _field("oct/t_ns", t_ns, (), "i")
+        tr = _field("oct/t_recv_ns", t_recv_ns, (), "i")
+        self._push(
+            "volume", {"oct/volume": d, "oct/frame_index": fi, "oct/t_ns": t, "oct/t_recv_ns": tr}
+        )
+        self._buffered_volumes += 1
+        if self._buffered_volumes >= 16:
+            self._write_volumes()
+        self.maybe_flush()
+
+    def append_label(self, force: float, force_vector, valid: bool) -> None:
+        self._check_open()
+        vals = {
+            "label/force": _field("label/force", force, (), "f"),
+            "label/force_vector": _field("label/force_vector", force_vector, (3,), "f"),
+            "label/valid": _field("label/valid", valid, (), "b"),
+        }
+        self._push("label", vals)
+
+    def append_wrench(
+        self, t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip
+    ) -> None:
+        self._check_open()
+        vals = {
+            "force/t_ns": _field("force/t_ns", t_ns, (), "i"),
+            "force/t_recv_ns": _field("force/t_recv_ns", t_recv_ns, (), "i"),
+            "force/rdt_sequence": _field("force/rdt_sequence", rdt_sequence, (), "i"),
+            "force/ft_sequence": _field("force/ft_sequence", ft_sequence, (), "i"),
+            "force/status": _field("force/status", status, (), "i"),
+            "force/counts": _field("force/counts", counts, (6,), "i"),
+            "force/wrench": _field("force/wrench", wrench, (6,), "f"),
+            "force/tip": _field("force/tip", tip, (3,), "f"),
+        }
+        self._push("wrench", vals)
+        self.maybe_flush()
+
+    def append_wrenches(
+        self, t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip
+    ) -> None:
+        """M wrench rows at once (arrays of M, or (M, 6) / (M, 3))."""
+        self._check_open()
+        m = len(np.asarray(t_ns).reshape(-1))
+        cols = {
+            "force/t_ns": _field("force/t_ns", np.asarray(t_ns).reshape(-1), (m,), "i"),
+            "force/t_recv_ns": _field("force/t_recv_ns", t_recv_ns, (m,), "i"),
+            "force/rdt_sequence": _field("force/rdt_sequence", rdt_sequence, (m,), "i"),
+            "force/ft_sequence": _field("force/ft_sequence", ft_sequence, (m,), "i"),
+            "force/status": _field("force/status", status, (m,), "i"),
+            "force/counts": _field("force/counts", counts, (m, 6), "i"),
+            "force/wrench": _field("force/wrench", wrench, (m, 6), "f"),
+            "force/tip": _field("force/tip", tip, (m, 3), "f"),
+        }
+        for name, col in cols.items():
+            self._buf[name].extend(col)
+        self.rows["wrench"] += m
+        self.maybe_flush()
+
+    def append_pose(self, t_ns, pose, target) -> None:
+        self._check_open()
+        vals = {
+            "hexapod/t_ns": _field("hexapod/t_ns", t_ns, (), "i"),
+            "hexapod/pose": _field("hexapod/pose", pose, (6,), "f"),
+            "hexapod/target": _field("hexapod/target", target, (6,), "f"),
+        }
+        self._push("pose", vals)
+        self.maybe_flush()
+
+    def append_poses(self, t_ns, poses, targets) -> None:
+        self._check_open()
+        k = len(np.asarray(t_ns).reshape(-1))
+        cols = {
+            "hexapod/t_ns": _field("hexapod/t_ns", np.asarray(t_ns).reshape(-1), (k,), "i"),
+            "hexapod/pose": _field("hexapod/pose", poses, (k, 6), "f"),
+            "hexapod/target": _field("hexapod/target", targets, (k, 6), "f"),
+        }
+        for name, col in cols.items():
+            self._buf[name].extend(col)
+        self.rows["pose"] += k
+        self.maybe_flush()
+
+    def event(self, t_ns: int, kind: str, detail: str = "") -> None:
+        """One event (stops, limits, gaps, operator); flushed at once, events are rare and vital."""
+        self._check_open()
+        t = int(_field("events.t_ns", t_ns, (), "i"))
+        k = str(kind).encode("utf-8", "replace")
+        if not k or len(k) > 32:
+            raise WriterError(f"events.kind: {kind!r} must be 1 to 32 bytes")
+        d = str(detail).encode("utf-8", "replace")
+        if len(d) > 480:
+            d = d[:477] + b"..."
+        self._push("event", {"events": (t, k, d)})
+        self.flush()
+
+    def set_counters(self, counters: dict) -> None:
+        """Store the stream counters (JSON) in the root attributes."""
+        self._check_open()
+        self._counters_json = json.dumps(counters, sort_keys=True)
+        self._f.attrs["counters"] = self._counters_json
+
+    # ------------------------------------------------------------------ I/O
+    def _check_open(self) -> None:
+        if self.closed:
+            raise WriterError(f"{self.path}: writer is closed (status {self.status!r})")
+
+    def _append(self, name: str, rows: list) -> None:
+        if not rows:
+            return
+        dtype, _, _ = LAYOUT[name]
+        arr = np.asarray(rows if name != "events" else np.array(rows, dtype=EVENT_DTYPE))
+        arr = arr.astype(dtype, copy=False)
+        d = self._ds[name]
+        n = d.shape[0]
+        d.resize(n + len(arr), axis=0)
+        d[n:] = arr
+        rows.clear()
+
+    def _write_volumes(self) -> None:
+        vols = self._buf["oct/volume"]
+        if vols:
+            d = self._ds["oct/volume"]
+            n = d.shape[0]
+            d.resize(n + len(vols), axis=0)
+            d[n:] = np.stack(vols)
+            vols.clear()
+        self._buffered_volumes = 0
+
+    def flush(self) -> None:
+        """Append every buffered row and flush the file to disk (SWMR readers see it)."""
+        if self.closed:
+            return
+        self._write_volumes()
+        for name in LAYOUT:
+            if name != "oct/volume":
+                self._append(name, self._buf[name])
+        self._f.flush()
+        self._last_flush = time.monotonic()
+
+    def maybe_flush(self) -> None:
+        """Flush if the flush interval has passed; call it now and then even with no data."""
+        if not self.closed and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def close(self, status: str = "complete", counters: dict | None = None) -> None:
+        if self.closed:
+            return
+        if not _status_ok(status):
+            raise WriterError(
+                f"status = {status!r}: must be 'complete', 'stopped: <reason>' or "
+                "'aborted: <reason>'"
+            )
+        if counters is not None:
+            self.set_counters(counters)
+        self.flush()
+        self._f.attrs["status"] = status
+        self._f.flush()
+        self._f.close()
+        self.status = status
+        self.closed = True
+
+    def __enter__(self) -> ExperimentWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if not self.closed:
+            self.close("complete" if exc is None else f"aborted: {type(exc).__name__}: {exc}")

@@ -1,0 +1,80 @@
+"""`rig serve`: live force estimation from the bus's volume stream (see rig.serve)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+class EstimatorUnavailable(RuntimeError):
+    """inference.runtime (or its StreamingEstimator) cannot be imported."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="trained model checkpoint (.pt)")
+    parser.add_argument("--bus-in", help="where volumes are published (default: [bus] endpoint)")
+    parser.add_argument(
+        "--bus-out", help="where estimates are published (default: [bus] estimate_endpoint)"
+    )
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:0, ...")
+    parser.add_argument("--config", help="rig TOML file merged over the default")
+    parser.add_argument("--status-interval", type=float, help="seconds between status lines")
+
+
+def load_estimator(checkpoint: str, device: str):
+    """The streaming estimator from `inference.runtime`, imported only here (it pulls in torch)."""
+    try:
+        from inference.runtime import StreamingEstimator
+    except ImportError as e:
+        raise EstimatorUnavailable(
+            f"the streaming estimator is not available (inference.runtime.StreamingEstimator: {e})"
+        ) from None
+    return StreamingEstimator.from_checkpoint(checkpoint, device)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rig.bus import BusError
+    from rig.config import load
+    from rig.serve import EstimateService
+
+    cfg = load(args.config)
+    if not Path(args.checkpoint).is_file():
+        print(f"rig serve: --checkpoint {args.checkpoint!r}: no such file", file=sys.stderr)
+        return 2
+    try:
+        estimator = load_estimator(args.checkpoint, args.device)
+    except EstimatorUnavailable as e:
+        print(f"rig serve: {e}", file=sys.stderr)
+        return 2
+    bus_in = args.bus_in or cfg.bus.endpoint
+    bus_out = args.bus_out or cfg.bus.estimate_endpoint
+    interval = cfg.serve.status_interval_s if args.status_interval is None else args.status_interval
+    try:
+        service = EstimateService(
+            estimator,
+            bus_in,
+            bus_out,
+            status_interval_s=interval,
+            rcvhwm=cfg.serve.rcvhwm,
+            hwm=cfg.bus.hwm,
+        )
+    except BusError as e:
+        print(f"rig serve: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"rig serve: {estimator.model_name} (p={estimator.history}, f={estimator.horizon}) "
+        f"on {args.device}: volumes from {bus_in}, estimates on {service.pub.endpoint}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        service.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats = service.stats()
+        service.close()
+        print(f"rig serve: {stats}", file=sys.stderr)
+    return 0

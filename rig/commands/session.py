@@ -1,0 +1,59 @@
+"""`rig session`: an acquisition session (connect, reference, tare, find contact, N experiments).
+
+Exit status: 0 when every experiment completed or was stopped by the safety path as designed
+(the stop is the feature working), 1 when a device failed and the session aborted, 2 for a
+configuration refused before any motion, 130 when the operator pressed Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, help="rig TOML (merged over the default)")
+    parser.add_argument(
+        "--mock",
+        action="store_true",
+        help="start the whole mock rig in a child process on ephemeral ports and use it",
+    )
+    parser.add_argument("--experiments", type=int, default=1, metavar="N")
+    parser.add_argument("--trajectory", choices=("sine", "spline"), default="sine")
+    parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="per experiment")
+    parser.add_argument(
+        "--force-limit", type=float, metavar="N", help="measured tip force limit (safety)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR")
+    parser.add_argument("--seed", type=int, default=None, help="experiment parameter draws")
+    parser.add_argument("--truth", type=Path, help="with --mock: the mock rig's truth file")
+    parser.add_argument("--plot", action="store_true", help="plot the first experiment")
+    parser.add_argument("--display", action="store_true", help="serve the live display")
+    parser.add_argument(
+        "--session-id", help="folder name under DIR (default: UTC time of the start)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig.session import SessionOptions, run_session
+
+    if args.truth is not None and not args.mock:
+        print("rig session: --truth needs --mock (a real rig has no truth file)")
+        return 2
+    opts = SessionOptions(
+        config_path=args.config,
+        mock=args.mock,
+        experiments=args.experiments,
+        trajectory=args.trajectory,
+        duration_s=args.duration,
+        force_limit_n=args.force_limit,
+        out=args.out,
+        seed=args.seed,
+        truth=args.truth,
+        plot=args.plot,
+        display=args.display,
+        session_id=args.session_id,
+        quiet=args.quiet,
+    )
+    return run_session(opts)

@@ -1,0 +1,52 @@
+"""`rig train`: train one of the paper's models on recorded experiments (see inference/train.py).
+
+Multi-GPU: `torchrun --nproc_per_node N -m rig.cli train ... --device cuda` (one process per GPU,
+DistributedDataParallel; `--batch` is per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from inference.models import NAMES
+
+    parser.add_argument("--data", nargs="+", required=True, help="experiment files or folders")
+    parser.add_argument("--model", required=True, choices=NAMES)
+    parser.add_argument("--p", type=int, default=6, help="history: frames per window")
+    parser.add_argument("--f", type=int, default=0, help="horizon: frames ahead of the window")
+    parser.add_argument("--epochs", type=int, default=100)
+    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    parser.add_argument("--batch", type=int, default=8, help="samples per step (per process)")
+    parser.add_argument("--lr", type=float, default=5e-5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument("--val", nargs="*", default=[], help="validation experiments (file stems)")
+    parser.add_argument("--val-every", type=int, default=1, help="validate every N epochs")
+    parser.add_argument("--pseudo", action="store_true", help="feed pseudo volumes (volume models)")
+    parser.add_argument(
+        "--cache-dir", default=None, help="preprocessing cache (default: beside data)"
+    )
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    parser.add_argument("--resume", action="store_true", help="continue from <out>.last.pt")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--out", required=True, help="checkpoint path (best by validation MAE)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from inference.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        data=args.data, model=args.model, out=args.out, p=args.p, f=args.f, epochs=args.epochs,
+        max_steps=args.max_steps, batch=args.batch, lr=args.lr, seed=args.seed,
+        device=args.device, val=args.val, resume=args.resume, pseudo=args.pseudo,
+        val_every=args.val_every, cache_dir=args.cache_dir, workers=args.workers,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    result = train(cfg)
+    if result:
+        mae = result.get("val_mae")
+        shown = f", validation MAE {mae * 1e3:.2f} mN" if mae is not None else ""
+        print(f"trained {args.model}: {result['steps']} steps{shown}; checkpoint {args.out}")
+    return 0

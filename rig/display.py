@@ -1,0 +1,569 @@
+"""The live force display: bus -> DisplayState -> a local web page (websocket) or a terminal (rich).
+
+The display is a viewer, never part of the safety path: it subscribes to the bus (wrench, event
+and, when asked, volume headers; estimate from the estimator's endpoint), keeps a bounded window of
+what it saw, and pushes compact JSON updates at ~25 Hz to every connected browser. A browser that
+cannot keep up misses updates (counted) rather than growing a queue.
+
+Shown: measured tip force (wrench header `force_n`, else |`tip`|), estimated force (estimate with
+horizon 0) and predicted force (horizon f > 0, plotted at t + f OCT periods), the limit lines
+(CLI flags first; an `event` of kind "limits" whose detail is JSON {force_limit_n,
+estimate_limit_n, predict_limit_n} replaces them), the latch (an `event` "stop" latches with its
+detail as the cause, "clear" clears it), and stream health (rates, gaps, estimate latency, skips).
+
+Page protocol (websocket `/ws`): first a {"type": "snapshot", ...} with the whole window, then
+{"type": "update", ...} with the samples since the previous update. Times are seconds since the
+server started (host monotonic clock); `now` is the server's time at sending. Samples are
+[t, force] pairs; `m0`, `e0`, `p0` give the running index of each list's first sample, so the page
+drops a sample it already holds (one may repeat across a snapshot and the next update).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import zmq
+
+from rig.bus import Message, Subscriber
+
+LIMIT_KEYS = ("force_limit_n", "estimate_limit_n", "predict_limit_n")
+STATIC = {
+    "/": ("index.html", "text/html; charset=utf-8"),
+    "/index.html": ("index.html", "text/html; charset=utf-8"),
+    "/app.js": ("app.js", "text/javascript; charset=utf-8"),
+    "/style.css": ("style.css", "text/css; charset=utf-8"),
+}
+
+
+class _Series:
+    """A bounded time series, plus the points not yet sent in an update."""
+
+    def __init__(self, maxlen: int):
+        self.points: deque[tuple[float, float]] = deque(maxlen=maxlen)
+        self.new: deque[tuple[float, float]] = deque(maxlen=maxlen)
+        self.count = 0
+
+    def add(self, t: float, v: float) -> None:
+        p = (round(t, 4), round(v, 4))
+        self.points.append(p)
+        self.new.append(p)
+        self.count += 1
+
+    def take(self) -> list:
+        out = list(self.new)
+        self.new.clear()
+        return out
+
+    def trim(self, t_min: float) -> None:
+        while self.points and self.points[0][0] < t_min:
+            self.points.popleft()
+
+    def last(self) -> float | None:
+        return self.points[-1][1] if self.points else None
+
+
+def _parse_detail(detail: str) -> dict | None:
+    try:
+        obj = json.loads(detail)
+    except (TypeError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+class DisplayState:
+    """What the display knows; thread-safe (the bus thread applies, the UI takes)."""
+
+    def __init__(
+        self,
+        window_s: float = 10.0,
+        limits: Mapping[str, float | None] | None = None,
+        oct_rate_hz: float = 60.0,
+        max_points: int = 50_000,
+    ):
+        self.window_s = float(window_s)
+        self.oct_rate_hz = float(oct_rate_hz)
+        self.epoch_ns = time.monotonic_ns()
+        self._lock = threading.Lock()
+        self.measured = _Series(max_points)
+        self.estimated = _Series(max_points)
+        self.predicted = _Series(max_points)
+        self.limits: dict[str, float | None] = {k: None for k in LIMIT_KEYS}
+        for k, v in (limits or {}).items():
+            if k not in self.limits:
+                raise ValueError(f"display limit {k!r}: must be one of {', '.join(LIMIT_KEYS)}")
+            self.limits[k] = None if v is None else float(v)
+        self.latch: dict[str, Any] = {"stopped": False, "cause": "", "t": None}
+        self.events: deque[dict] = deque(maxlen=8)
+        self._arrivals: dict[str, deque[int]] = {}
+        self._last_arrival: dict[str, int] = {}
+        self.latency_ns: deque[int] = deque(maxlen=600)
+        self.skipped = 0
+        self.model = ""
+        self.last_frame_index: int | None = None
+        self.horizon: int | None = None
+        self.no_force = 0  # wrench headers without force_n or tip
+        self.bus: dict[str, Any] = {"gaps": {}, "malformed": 0}
+        self.client_drops = 0
+        self.clients = 0
+
+    def _t(self, t_ns: int) -> float:
+        return (int(t_ns) - self.epoch_ns) / 1e9
+
+    def apply(self, msg: Message, t_recv_ns: int | None = None) -> None:
+        """Take one bus message into the state."""
+        now = time.monotonic_ns() if t_recv_ns is None else t_recv_ns
+        h = msg.header
+        with self._lock:
+            arr = self._arrivals.setdefault(msg.topic, deque(maxlen=20_000))
+            arr.append(now)
+            self._last_arrival[msg.topic] = now
+            t = self._t(h.get("t_ns", now))
+            if msg.topic == "wrench":
+                f = h.get("force_n")
+                if f is None and isinstance(h.get("tip"), list) and len(h["tip"]) == 3:
+                    f = math.sqrt(sum(float(x) ** 2 for x in h["tip"]))
+                if f is None:
+                    self.no_force += 1
+                else:
+                    self.measured.add(t, float(f))
+            elif msg.topic == "estimate":
+                horizon = int(h.get("horizon", 0))
+                self.horizon = horizon
+                if horizon > 0:
+                    self.predicted.add(t + horizon / self.oct_rate_hz, float(h["force"]))
+                else:
+                    self.estimated.add(t, float(h["force"]))
+                if "latency_ns" in h:
+                    self.latency_ns.append(int(h["latency_ns"]))
+                self.skipped += int(h.get("skipped", 0))
+                self.model = str(h.get("model", ""))
+                self.last_frame_index = h.get("frame_index")
+            elif msg.topic == "volume":
+                self.last_frame_index = h.get("frame_index", self.last_frame_index)
+            elif msg.topic == "event":
+                self._event(str(h.get("kind", "")), str(h.get("detail", "")), t)
+
+    def _event(self, kind: str, detail: str, t: float) -> None:
+        self.events.append({"t": round(t, 3), "kind": kind, "detail": detail[:300]})
+        if kind == "limits":
+            obj = _parse_detail(detail) or {}
+            for k in LIMIT_KEYS:
+                v = obj.get(k, obj.get(k.removesuffix("_limit_n")))
+                if isinstance(v, int | float) and math.isfinite(v):
+                    self.limits[k] = float(v)
+        elif kind == "stop":
+            obj = _parse_detail(detail)
+            cause = detail
+            if obj is not None:
+                cause = str(obj.get("cause", obj.get("reason", detail)))
+                extra = {k: v for k, v in obj.items() if k not in ("cause", "reason")}
+                if extra:
+                    cause += " (" + ", ".join(f"{k} {v}" for k, v in extra.items()) + ")"
+            self.latch = {"stopped": True, "cause": cause or "(no cause given)", "t": round(t, 3)}
+        elif kind == "clear":
+            self.latch = {"stopped": False, "cause": "", "t": round(t, 3)}
+
+    def set_bus_counters(self, gaps: Mapping[str, int], malformed: int) -> None:
+        with self._lock:
+            self.bus = {"gaps": dict(gaps), "malformed": int(malformed)}
+
+    def _rate(self, topic: str, now: int) -> float:
+        arr = self._arrivals.get(topic)
+        if not arr:
+            return 0.0
+        while arr and arr[0] < now - 2_000_000_000:
+            arr.popleft()
+        return len(arr) / 2.0
+
+    def _status(self, now: int) -> dict:
+        lat = np.asarray(self.latency_ns, dtype=np.float64)
+        latency = None
+        if lat.size:
+            p50, p99 = np.percentile(lat, [50, 99]) / 1e6
+            latency = {"last": round(lat[-1] / 1e6, 2), "p50": round(p50, 2), "p99": round(p99, 2)}
+        topics = ("wrench", "estimate", "event", "volume")
+        return {
+            "now": round(self._t(now), 4),
+            "window_s": self.window_s,
+            "latch": dict(self.latch),
+            "limits": dict(self.limits),
+            "health": {
+                "rate_hz": {k: self._rate(k, now) for k in topics if k in self._arrivals},
+                "age_s": {k: round((now - v) / 1e9, 2) for k, v in self._last_arrival.items()},
+                "gaps": self.bus["gaps"],
+                "malformed": self.bus["malformed"],
+                "latency_ms": latency,
+                "skipped": self.skipped,
+                "model": self.model,
+                "horizon": self.horizon,
+                "frame_index": self.last_frame_index,
+                "no_force": self.no_force,
+                "client_drops": self.client_drops,
+                "clients": self.clients,
+            },
+            "last": {
+                "measured": self.measured.last(),
+                "estimated": self.estimated.last(),
+                "predicted": self.predicted.last(),
+            },
+            "counts": {
+                "measured": self.measured.count,
+                "estimated": self.estimated.count,
+                "predicted": self.predicted.count,
+            },
+            "events": list(self.events),
+        }
+
+    def snapshot(self, now_ns: int | None = None) -> dict:
+        """The whole window (for a new page and for the terminal)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        with self._lock:
+            t_min = self._t(now) - self.window_s - 1.0
+            for s in (self.measured, self.estimated, self.predicted):
+                s.trim(t_min)
+            out = self._status(now)
+            out.update(type="snapshot")
+            for key, series in (("m", self.measured), ("e", self.estimated), ("p", self.predicted)):
+                out[key] = list(series.points)
+                out[key + "0"] = series.count - len(series.points)
+        return out
+
+    def take_update(self, now_ns: int | None = None) -> dict:
+        """The samples since the previous update, with the current status."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        with self._lock:
+            t_min = self._t(now) - self.window_s - 1.0
+            for s in (self.measured, self.estimated, self.predicted):
+                s.trim(t_min)
+            out = self._status(now)
+            out.update(type="update")
+            for key, series in (("m", self.measured), ("e", self.estimated), ("p", self.predicted)):
+                out[key] = series.take()
+                out[key + "0"] = series.count - len(out[key])
+        return out
+
+
+class BusFeed:
+    """A thread that applies bus messages to a DisplayState (closed with close())."""
+
+    def __init__(self, state: DisplayState, bus: str, estimates: str | None, volumes: bool = False):
+        self.state = state
+        topics = ["wrench", "event"] + (["volume"] if volumes else [])
+        # decode=False: the display reads headers only, so payloads are never turned into arrays
+        self.subs = [Subscriber(bus, topics, hwm=5000, decode=False)]
+        if estimates:
+            self.subs.append(Subscriber(estimates, ["estimate"], hwm=2000, decode=False))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="display-bus", daemon=True)
+
+    def start(self) -> BusFeed:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        poller = zmq.Poller()
+        for s in self.subs:
+            poller.register(s.socket, zmq.POLLIN)
+        while not self._stop.is_set():
+            ready = dict(poller.poll(50))
+            for s in self.subs:
+                if s.socket in ready:
+                    for msg in s.drain(limit=5000):
+                        self.state.apply(msg)
+            gaps: dict[str, int] = {}
+            for s in self.subs:
+                for k, v in s.gaps.items():
+                    gaps[k] = gaps.get(k, 0) + v
+            self.state.set_bus_counters(gaps, sum(s.malformed for s in self.subs))
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        for s in self.subs:
+            s.close()
+
+
+def _static(name: str) -> bytes:
+    return resources.files("rig").joinpath("display_static", name).read_bytes()
+
+
+class DisplayServer:
+    """The web display: static page + websocket `/ws` on one loopback HTTP port.
+
+    `start()` returns the page's URL; `close()` stops the server, the bus thread and the sockets.
+    Limits given here are the starting values (a "limits" event replaces them).
+    """
+
+    def __init__(
+        self,
+        bus: str = "tcp://127.0.0.1:5555",
+        estimates: str | None = "tcp://127.0.0.1:5556",
+        host: str = "127.0.0.1",
+        port: int = 8050,
+        force_limit: float | None = None,
+        estimate_limit: float | None = None,
+        predict_limit: float | None = None,
+        window_s: float = 10.0,
+        update_hz: float = 25.0,
+        volumes: bool = False,
+        oct_rate_hz: float = 60.0,
+        max_client_buffer: int = 1 << 20,
+    ):
+        limits = dict(zip(LIMIT_KEYS, (force_limit, estimate_limit, predict_limit), strict=True))
+        self.state = DisplayState(window_s, limits, oct_rate_hz)
+        self.bus, self.estimates, self.volumes = bus, estimates, volumes
+        self.host, self.port = host, int(port)
+        self.update_hz = float(update_hz)
+        self.max_client_buffer = int(max_client_buffer)
+        self.updates_sent = 0
+        self._feed: BusFeed | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._closing: asyncio.Event | None = None
+        self._error: BaseException | None = None
+        self.url: str | None = None
+
+    def start(self) -> str:
+        self._feed = BusFeed(self.state, self.bus, self.estimates, self.volumes).start()
+        self._thread = threading.Thread(target=self._serve_thread, name="display-http", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(10) or self._error is not None:
+            self.close()
+            raise RuntimeError(f"display: cannot serve on {self.host}:{self.port}: {self._error}")
+        return self.url
+
+    def _serve_thread(self) -> None:
+        self._loop = asyncio.new_event_loop()
+        try:
+            self._loop.run_until_complete(self._main())
+        except BaseException as e:
+            self._error = e
+            self._ready.set()
+        finally:
+            self._loop.close()
+
+    def _process_request(self, connection, request):
+        from websockets.datastructures import Headers
+        from websockets.http11 import Response
+
+        path = request.path.split("?", 1)[0]
+        if path == "/ws":
+            return None
+        if path == "/state.json":
+            body = json.dumps(self.state.snapshot()).encode()
+            ctype = "application/json"
+        elif path in STATIC:
+            name, ctype = STATIC[path]
+            body = _static(name)
+        else:
+            return connection.respond(404, f"not found: {path}\n")
+        headers = Headers(
+            [
+                ("Content-Type", ctype),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("Connection", "close"),
+            ]
+        )
+        return Response(200, "OK", headers, body)
+
+    async def _handler(self, connection) -> None:
+        await connection.send(json.dumps(self.state.snapshot()))
+        async for _ in connection:  # the page sends nothing we need; wait for it to leave
+            pass
+
+    async def _main(self) -> None:
+        from websockets.asyncio.server import broadcast, serve
+
+        self._closing = asyncio.Event()
+        async with serve(
+            self._handler,
+            self.host,
+            self.port,
+            process_request=self._process_request,
+            compression=None,
+            max_size=1 << 16,
+        ) as server:
+            port = server.sockets[0].getsockname()[1]
+            self.url = f"http://{self.host}:{port}/"
+            self._ready.set()
+            period = 1.0 / self.update_hz
+            while not self._closing.is_set():
+                try:
+                    await asyncio.wait_for(self._closing.wait(), timeout=period)
+                except TimeoutError:
+                    pass
+                conns = list(server.connections)
+                self.state.clients = len(conns)
+                update = self.state.take_update()
+                if not conns:
+                    continue
+                ok = []
+                for c in conns:
+                    if c.transport.get_write_buffer_size() > self.max_client_buffer:
+                        self.state.client_drops += 1  # a stalled page misses updates
+                    else:
+                        ok.append(c)
+                broadcast(ok, json.dumps(update, separators=(",", ":")))
+                self.updates_sent += 1
+
+    def wait_connected(self, publisher, timeout_s: float = 5.0) -> None:
+        """Block until the bus thread receives from `publisher` (tests, embedding sessions)."""
+        from rig.bus import connect
+
+        subs = [s for s in self._feed.subs if s.endpoint == publisher.endpoint]
+        if not subs:
+            raise ValueError(f"display: not subscribed to {publisher.endpoint}")
+        connect(publisher, *subs, timeout_s=timeout_s, read=False)
+
+    def close(self) -> None:
+        if self._loop is not None and self._closing is not None and self._loop.is_running():
+            self._loop.call_soon_threadsafe(self._closing.set)
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+        if self._feed is not None:
+            self._feed.close()
+            self._feed = None
+
+    def __enter__(self) -> DisplayServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# The terminal display (rich)
+
+_BLOCKS = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(points, t0: float, t1: float, width: int, top: float) -> str:
+    """One row of block characters: the maximum force in each time bin, scaled to `top`."""
+    cols = [None] * width
+    span = max(t1 - t0, 1e-9)
+    for t, v in points:
+        i = int((t - t0) / span * width)
+        if 0 <= i < width:
+            cols[i] = v if cols[i] is None else max(cols[i], v)
+    out = []
+    for v in cols:
+        if v is None:
+            out.append(" ")
+        else:
+            k = int(min(max(v / top, 0.0), 1.0) * (len(_BLOCKS) - 1))
+            out.append(_BLOCKS[k])
+    return "".join(out)
+
+
+def render_tui(snap: Mapping[str, Any], width: int = 100):
+    """A rich renderable of a snapshot: latch banner, force table with sparklines, health."""
+    from rich.console import Group
+    from rich.panel import Panel
+    from rich.table import Table
+    from rich.text import Text
+
+    latch = snap["latch"]
+    if latch["stopped"]:
+        banner = Panel(
+            Text(f"STOPPED: {latch['cause']}", style="bold white on red", justify="center"),
+            style="bold red",
+            title="LATCHED",
+        )
+    else:
+        banner = Panel(Text("running (latch clear)", style="bold green", justify="center"))
+    now, win = snap["now"], snap["window_s"]
+    limits = snap["limits"]
+    series = [
+        ("measured", snap["m"], "force_limit_n", "cyan"),
+        ("estimated", snap["e"], "estimate_limit_n", "yellow"),
+        ("predicted", snap["p"], "predict_limit_n", "magenta"),
+    ]
+    vals = [v for _, pts, _, _ in series for _, v in pts]
+    lims = [v for v in limits.values() if v is not None]
+    top = max([0.5, *(v * 1.1 for v in vals), *(v * 1.2 for v in lims)])
+    spark_w = max(10, width - 44)
+    table = Table(expand=True, title=f"force (N), last {win:g} s, full scale {top:.2f} N")
+    table.add_column("stream")
+    table.add_column("last", justify="right")
+    table.add_column("limit", justify="right")
+    table.add_column("history", no_wrap=True)
+    for name, pts, lk, color in series:
+        last = snap["last"][name]
+        lim = limits[lk]
+        over = last is not None and lim is not None and last > lim
+        table.add_row(
+            Text(name, style=color),
+            Text("-" if last is None else f"{last:.3f}", style="bold red" if over else ""),
+            "-" if lim is None else f"{lim:.2f}",
+            Text(sparkline(pts, now - win, now, spark_w, top), style=color),
+        )
+    h = snap["health"]
+    lat = h["latency_ms"]
+    health = Table.grid(padding=(0, 2))
+    rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in h["rate_hz"].items()) or "no messages yet"
+    gaps = ", ".join(f"{k} {v}" for k, v in h["gaps"].items()) or "none"
+    health.add_row("rates", rates)
+    health.add_row("gaps", f"{gaps}; malformed {h['malformed']}")
+    health.add_row(
+        "estimates",
+        (
+            f"{h['model'] or '-'} f={h['horizon']}, latency last {lat['last']} ms "
+            f"p50 {lat['p50']} ms p99 {lat['p99']} ms, skipped {h['skipped']}"
+            if lat
+            else "none yet"
+        ),
+    )
+    return Group(banner, table, Panel(health, title="stream health"))
+
+
+def render_text(snap: Mapping[str, Any], width: int = 100) -> str:
+    """The terminal display rendered once to plain text (tests, logs)."""
+    from rich.console import Console
+
+    console = Console(file=io.StringIO(), width=width, record=True, color_system=None)
+    console.print(render_tui(snap, width))
+    return console.export_text()
+
+
+def run_tui(
+    bus: str,
+    estimates: str | None,
+    limits: Mapping[str, float | None],
+    window_s: float = 10.0,
+    refresh_hz: float = 4.0,
+    volumes: bool = False,
+    oct_rate_hz: float = 60.0,
+) -> None:
+    """Show the display in the terminal until Ctrl-C."""
+    from rich.console import Console
+    from rich.live import Live
+
+    state = DisplayState(window_s, limits, oct_rate_hz)
+    feed = BusFeed(state, bus, estimates, volumes).start()
+    console = Console()
+    try:
+        with Live(
+            render_tui(state.snapshot(), console.width),
+            console=console,
+            refresh_per_second=refresh_hz,
+            screen=False,
+        ) as live:
+            while True:
+                time.sleep(1.0 / refresh_hz)
+                live.update(render_tui(state.snapshot(), console.width))
+    finally:
+        feed.close()

@@ -1,0 +1,339 @@
+"""The one latched stop path of the rig (DESIGN.md, Safety).
+
+Every cause (measured force over its limit, estimated or predicted force over its limit, a stale
+stream, a hexapod error, the operator) goes through `StopLatch.trip`, which writes the hexapod's
+immediate stop first and only then records why. The first trip wins and stays latched: nothing
+resumes motion until the operator clears it. The latch quacks like a `threading.Event`
+(`is_set()`, `wait()`), so the trajectory executor can take it as its stop flag.
+
+The measured-force check runs in the force sensor's receive thread (`ForceLimitMonitor` is a
+listener), never behind a queue or a UI, so the stop byte leaves within one force period.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+
+# Causes; a stopped experiment's status is "stopped: <cause>".
+FORCE_LIMIT = "force limit"
+ESTIMATE_LIMIT = "estimate limit"
+PREDICT_LIMIT = "predicted force limit"
+STALE_WRENCH = "stale wrench stream"
+STALE_VOLUME = "stale volume stream"
+STALE_ESTIMATE = "stale estimate stream"
+HEXAPOD_ERROR = "hexapod error"
+OPERATOR = "operator"
+
+
+class Trip(NamedTuple):
+    t_ns: int
+    cause: str
+    detail: str
+
+
+class StopLatch:
+    """First trip wins: stop_now() at once, then on_trip(trip); stays set until clear(operator).
+
+    stop_now must be safe to call from any thread (the hexapod driver's stop_now() writes #24 on
+    the socket without waiting for a pending query). A failing stop_now is not swallowed
+    silently: it is kept in `stop_error` and named in the trip's detail passed to on_trip.
+    """
+
+    def __init__(
+        self,
+        stop_now: Callable[[], Any],
+        on_trip: Callable[[Trip], Any] | None = None,
+        on_clear: Callable[[str, Trip], Any] | None = None,
+    ):
+        self._stop_now = stop_now
+        self._on_trip = on_trip
+        self._on_clear = on_clear
+        self._lock = threading.Lock()
+        self._event = threading.Event()
+        self._trip: Trip | None = None
+        self.history: list[Trip] = []
+        self.stop_error: Exception | None = None
+        self.callback_errors: list[Exception] = []
+
+    def trip(self, cause: str, detail: str = "", t_ns: int | None = None) -> bool:
+        """Latch and stop; True for the trip that latched, False when already latched."""
+        with self._lock:
+            if self._trip is not None:
+                return False
+            trip = Trip(time.monotonic_ns() if t_ns is None else int(t_ns), cause, detail)
+            self._trip = trip
+            self._event.set()  # the executor sends no further MOV from here on
+        try:
+            self._stop_now()
+        except Exception as e:  # the stop failing must be recorded, not lost
+            self.stop_error = e
+            trip = trip._replace(detail=f"{detail}; stop_now failed: {e}")
+            with self._lock:
+                self._trip = trip
+        self.history.append(trip)
+        if self._on_trip is not None:
+            try:
+                self._on_trip(trip)
+            except Exception as e:  # recording must never undo the stop
+                self.callback_errors.append(e)
+        return True
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+    @property
+    def tripped(self) -> Trip | None:
+        return self._trip
+
+    @property
+    def cause(self) -> str | None:
+        t = self._trip
+        return None if t is None else t.cause
+
+    @property
+    def status(self) -> str | None:
+        """The experiment status this trip means ("stopped: <cause>"), or None."""
+        t = self._trip
+        return None if t is None else f"stopped: {t.cause}"
+
+    def clear(self, operator: str) -> Trip | None:
+        """The operator's explicit release; returns the trip that was cleared."""
+        if not operator or not operator.strip():
+            raise ValueError("clear(operator): the operator who clears the latch must be named")
+        with self._lock:
+            trip, self._trip = self._trip, None
+            self._event.clear()
+        if trip is not None and self._on_clear is not None:
+            self._on_clear(operator, trip)
+        return trip
+
+
+# --- measured force -----------------------------------------------------------------------
+
+
+class ForceLimitMonitor:
+    """Listener for the force receive thread: SI wrench -> bias -> gravity -> tip -> |F| > limit.
+
+    `chain` is recorder.transform.ForceChain (or anything with its fast path): process_one(w)
+    subtracts bias and the gravity at the pose last given to set_pose() (per experiment: motion
+    is along the needle, the orientation does not change) and applies the tip transform;
+    tip_force_magnitude() reads the result. downstream(sample, wrench6, tip3, force_n) runs
+    after the check (recording, publishing) with copies it may keep, so it never delays the stop.
+    """
+
+    def __init__(
+        self,
+        latch: StopLatch,
+        limit_n: float,
+        chain: Any,
+        downstream: Callable[[Any, np.ndarray, np.ndarray, float], Any] | None = None,
+        on_wrench: Callable[[int], Any] | None = None,
+    ):
+        if not (limit_n > 0 and math.isfinite(limit_n)):
+            raise ValueError(f"force limit = {limit_n!r} N: must be a finite number > 0")
+        self.latch = latch
+        self.limit_n = float(limit_n)
+        self.chain = chain
+        self.downstream = downstream
+        self.on_wrench = on_wrench
+        self.armed = True
+        self.peak_n = 0.0
+        self.samples = 0
+        self.over_limit = 0
+        self.errors = 0
+        self.last_error: Exception | None = None
+
+    def reset_peak(self) -> None:
+        self.peak_n = 0.0
+
+    def __call__(self, sample: Any) -> None:
+        chain = self.chain
+        try:
+            comp, tip = chain.process_one(sample.wrench)
+            f = chain.tip_force_magnitude()
+        except Exception as e:  # a bad record must not kill the receive thread
+            self.errors += 1
+            self.last_error = e
+            return
+        if f > self.limit_n:
+            self.over_limit += 1
+            if self.armed and not self.latch.is_set():
+                self.latch.trip(
+                    FORCE_LIMIT,
+                    f"|F_tip| = {f:.4f} N > limit {self.limit_n:.4f} N at "
+                    f"ft_sequence {sample.ft_sequence} (rdt_sequence {sample.rdt_sequence})",
+                    sample.t_ns,
+                )
+        self.samples += 1
+        if f > self.peak_n:
+            self.peak_n = f
+        if self.on_wrench is not None:
+            self.on_wrench(sample.t_recv_ns)
+        if self.downstream is not None:
+            try:
+                self.downstream(sample, comp.copy(), tip[:3].copy(), f)
+            except Exception as e:
+                self.errors += 1
+                self.last_error = e
+
+
+# --- stale streams ----------------------------------------------------------------------------
+
+
+class _Stream:
+    __slots__ = ("name", "cause", "timeout_ns", "last_ns", "armed")
+
+    def __init__(self, name: str, cause: str, timeout_ns: int):
+        self.name, self.cause, self.timeout_ns = name, cause, timeout_ns
+        self.last_ns: int | None = None
+        self.armed = False
+
+
+class Watchdog:
+    """A thread with a short tick that trips the latch when a watched stream goes quiet.
+
+    A stream is watched from its first sample after arm() (a stream that never started is a
+    connection problem, reported by the session, not a stall); `seen(name)` is cheap enough to
+    call from every receive thread. Silence is only counted while this process was listening:
+    when the watchdog's own tick comes late (this process was stalled, e.g. a long GIL hold),
+    every stream gets its full timeout again from the end of that stall, so our own hiccup is
+    never blamed on a device.
+    """
+
+    def __init__(self, latch: StopLatch, tick_s: float = 0.005, stall_ticks: int = 4):
+        self.latch = latch
+        self.tick_s = tick_s
+        self._stall_ns = int(tick_s * stall_ticks * 1e9)
+        self._streams: dict[str, _Stream] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_check: int | None = None
+        self._listening_since = 0
+        self.own_stalls = 0
+
+    def watch(self, name: str, cause: str, period_s: float, periods: int) -> Callable[..., None]:
+        """Watch a stream; returns its feed function f(t_ns=None)."""
+        if period_s <= 0 or periods < 1:
+            raise ValueError(f"watchdog {name}: period {period_s} s x {periods} must be > 0")
+        s = _Stream(name, cause, int(period_s * periods * 1e9))
+        self._streams[name] = s
+
+        def seen(t_ns: int | None = None) -> None:
+            s.last_ns = time.monotonic_ns() if t_ns is None else t_ns
+
+        return seen
+
+    def seen(self, name: str, t_ns: int | None = None) -> None:
+        self._streams[name].last_ns = time.monotonic_ns() if t_ns is None else t_ns
+
+    def arm(self, *names: str) -> None:
+        """Start judging these streams (all when none named) from their next sample."""
+        for n in names or tuple(self._streams):
+            s = self._streams[n]
+            s.last_ns = None
+            s.armed = True
+
+    def disarm(self, *names: str) -> None:
+        for n in names or tuple(self._streams):
+            self._streams[n].armed = False
+
+    def check(self, now_ns: int | None = None) -> Trip | None:
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        last_check, self._last_check = self._last_check, now
+        if last_check is not None and now - last_check > self._stall_ns:
+            self._listening_since = now  # we were not listening: restart every window
+            self.own_stalls += 1
+        for s in list(self._streams.values()):
+            last = s.last_ns
+            if not s.armed or last is None:
+                continue
+            quiet = now - max(last, self._listening_since)
+            if quiet > s.timeout_ns and not self.latch.is_set():
+                self.latch.trip(
+                    s.cause,
+                    f"no {s.name} for {(now - last) / 1e6:.1f} ms "
+                    f"(limit {s.timeout_ns / 1e6:.1f} ms)",
+                    now,
+                )
+                return self.latch.tripped
+        return None
+
+    def start(self) -> Watchdog:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="watchdog", daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.tick_s):
+            self.check()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+            self._thread = None
+
+    def __enter__(self) -> Watchdog:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- estimates (fed from the bus's estimate topic by the serve wiring) ------------------------
+
+
+class EstimateMonitor:
+    """Estimate-based stops: estimated (horizon 0) or predicted (horizon > 0) force over its limit,
+    and a stale estimate stream (through a Watchdog). Disabled monitors only count."""
+
+    def __init__(
+        self,
+        latch: StopLatch,
+        estimate_limit_n: float,
+        predict_limit_n: float,
+        enabled: bool = True,
+        watchdog: Watchdog | None = None,
+        period_s: float = 1 / 60,
+        stale_periods: int = 12,
+    ):
+        self.latch = latch
+        self.estimate_limit_n = float(estimate_limit_n)
+        self.predict_limit_n = float(predict_limit_n)
+        self.enabled = enabled
+        self.estimates = 0
+        self.over_limit = 0
+        self._seen = None
+        if watchdog is not None:
+            self._seen = watchdog.watch("estimate", STALE_ESTIMATE, period_s, stale_periods)
+            if enabled:
+                watchdog.arm("estimate")
+
+    def on_estimate(self, header: dict) -> None:
+        self.estimates += 1
+        if self._seen is not None:
+            self._seen()
+        force = float(header["force"])
+        horizon = int(header.get("horizon", 0))
+        limit = self.predict_limit_n if horizon > 0 else self.estimate_limit_n
+        if force > limit:
+            self.over_limit += 1
+            if self.enabled and not self.latch.is_set():
+                cause = PREDICT_LIMIT if horizon > 0 else ESTIMATE_LIMIT
+                self.latch.trip(
+                    cause,
+                    f"{'predicted' if horizon > 0 else 'estimated'} force {force:.4f} N > limit "
+                    f"{limit:.4f} N at frame_index {header.get('frame_index')} "
+                    f"(horizon {horizon}, model {header.get('model', '?')})",
+                )

@@ -1,0 +1,236 @@
+"""The live estimation service: volumes in from the bus, one estimate out per loop iteration.
+
+Each iteration drains every volume queued now and pushes them into the estimator (cheap per-frame
+preprocessing; the estimator keeps its p-window), then runs ONE estimate on the newest window (the
+expensive part) and publishes it. A service that falls behind therefore never builds a backlog: it
+estimates the newest window and counts the volumes it skipped. Nothing queues without bound: the
+volume subscriber's RCVHWM caps what waits in ZeroMQ (volumes beyond it are dropped by ZeroMQ
+and show up as sequence gaps), and a drain keeps only the newest `history` volumes.
+
+Estimator protocol (duck-typed; the real one is `inference.runtime.StreamingEstimator`):
+
+    model_name: str        shown in every estimate
+    history: int           p, volumes per window
+    horizon: int           f, frames ahead the estimate refers to (0: the newest volume's time)
+    push(data: np.ndarray, frame_index: int, t_ns: int) -> None
+                           preprocess one raw volume into the window (cheap)
+    ready() -> bool        True once a full window is held
+    estimate() -> float    force (N) for the newest window (expensive)
+
+Only the last `history` volumes of a drained batch are pushed: older ones would leave the window
+before the estimate and cannot change them (they still count as received and skipped).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+
+from rig.bus import Publisher, Subscriber, estimate_header
+
+
+class Estimator(Protocol):
+    model_name: str
+    history: int
+    horizon: int
+
+    def push(self, data: np.ndarray, frame_index: int, t_ns: int) -> None: ...
+
+    def ready(self) -> bool: ...
+
+    def estimate(self) -> float: ...
+
+
+def percentiles_ms(values_ns, qs=(50, 99)) -> dict[str, float]:
+    """Percentiles in ms of a sequence of ns values ({} when empty)."""
+    if not len(values_ns):
+        return {}
+    p = np.percentile(np.asarray(values_ns, dtype=np.float64), qs) / 1e6
+    return {f"p{q}": float(v) for q, v in zip(qs, p, strict=True)}
+
+
+class EstimateService:
+    """Subscribes to `volume` on `bus_in`, publishes `estimate` on `bus_out`.
+
+    `bus_in` is an endpoint to connect to (or a ready Subscriber on the `volume` topic); `bus_out`
+    an endpoint to bind (or a ready Publisher). `rcvhwm` bounds the volumes queued in ZeroMQ.
+    """
+
+    def __init__(
+        self,
+        estimator: Estimator,
+        bus_in: str | Subscriber,
+        bus_out: str | Publisher,
+        status_interval_s: float = 5.0,
+        rcvhwm: int = 8,
+        hwm: int = 1000,
+        log: Callable[[str], None] | None = None,
+    ):
+        for name in ("model_name", "history", "horizon", "push", "ready", "estimate"):
+            if not hasattr(estimator, name):
+                raise TypeError(
+                    f"estimator {type(estimator).__name__} has no {name!r} (see rig.serve)"
+                )
+        if int(estimator.history) < 1:
+            raise ValueError(f"estimator history = {estimator.history!r}: must be >= 1")
+        self.estimator = estimator
+        self.rcvhwm = int(rcvhwm)
+        self._drain_cap = 100_000  # bounds one iteration's drain if the publisher outruns it
+        self._own_in = isinstance(bus_in, str)
+        self._own_out = isinstance(bus_out, str)
+        self.sub = Subscriber(bus_in, ["volume"], hwm=self.rcvhwm) if self._own_in else bus_in
+        self.pub = Publisher(bus_out, hwm=hwm) if self._own_out else bus_out
+        self.status_interval_s = float(status_interval_s)
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.seq = 0
+        self.volumes = 0  # volumes received
+        self.pushed = 0
+        self.skipped = 0  # volumes received but not the newest of any estimate
+        self.pending = 0  # received since the last estimate
+        self.warmup = 0  # received while the estimator's window was not yet full
+        self.max_batch = 0  # largest number of volumes drained in one iteration
+        self.compute_ns: deque[int] = deque(maxlen=4096)
+        self.latency_ns: deque[int] = deque(maxlen=4096)
+        self._interval: dict[str, Any] = self._new_interval()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    @staticmethod
+    def _new_interval() -> dict[str, Any]:
+        return {"t0": time.monotonic(), "volumes": 0, "estimates": 0, "skipped": 0, "lat": []}
+
+    def step(self, timeout_ms: int = 100) -> dict | None:
+        """One iteration: wait for volumes, drain, push, estimate once; the estimate header or None."""
+        first = self.sub.recv(timeout_ms)
+        if first is None:
+            self._maybe_status()
+            return None
+        # Only the newest `history` volumes are kept: a bounded window, however far behind we are.
+        batch: deque = deque(maxlen=int(self.estimator.history))
+        n = 0
+        msg = first
+        while msg is not None and n < self._drain_cap:
+            if msg.array is not None:
+                batch.append(msg)
+                n += 1
+            msg = self.sub.recv(0)
+        if not n:
+            return None
+        self.volumes += n
+        self._interval["volumes"] += n
+        self.max_batch = max(self.max_batch, n)
+        self.pending += n
+        for m in batch:
+            self.estimator.push(m.array, int(m.header["frame_index"]), int(m.header["t_ns"]))
+            self.pushed += 1
+        if not self.estimator.ready():
+            # volumes that fill the window are not skipped ones
+            self.warmup += self.pending
+            self.pending = 0
+            self._maybe_status()
+            return None
+        newest = batch[-1].header
+        t0 = time.monotonic_ns()
+        force = float(self.estimator.estimate())
+        t1 = time.monotonic_ns()
+        skipped = self.pending - 1
+        self.pending = 0
+        self.skipped += skipped
+        self._interval["skipped"] += skipped
+        volume_pub = int(newest.get("t_pub_ns", newest["t_ns"]))
+        header = estimate_header(
+            seq=self.seq,
+            t_ns=newest["t_ns"],
+            frame_index=newest["frame_index"],
+            horizon=self.estimator.horizon,
+            force=force,
+            latency_ns=0,
+            model=self.estimator.model_name,
+            skipped=skipped,
+        )
+        # the latency ends at the publish itself: set it as late as possible
+        header["latency_ns"] = time.monotonic_ns() - volume_pub
+        header["compute_ns"] = t1 - t0
+        sent = self.pub.publish("estimate", header)
+        self.seq += 1
+        self.compute_ns.append(t1 - t0)
+        self.latency_ns.append(header["latency_ns"])
+        self._interval["estimates"] += 1
+        self._interval["lat"].append(header["latency_ns"])
+        self._maybe_status()
+        return sent
+
+    def stats(self) -> dict:
+        return {
+            "model": self.estimator.model_name,
+            "volumes": self.volumes,
+            "estimates": self.seq,
+            "skipped": self.skipped,
+            "warmup": self.warmup,
+            "gaps": self.sub.gaps.get("volume", 0),
+            "max_batch": self.max_batch,
+            "latency_ms": percentiles_ms(self.latency_ns),
+            "compute_ms": percentiles_ms(self.compute_ns),
+        }
+
+    def status_line(self) -> str:
+        iv = self._interval
+        dt = max(time.monotonic() - iv["t0"], 1e-9)
+        lat = percentiles_ms(iv["lat"], (50, 99))
+        lat_txt = f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms" if lat else "latency -"
+        return (
+            f"serve [{self.estimator.model_name}]: volumes {iv['volumes'] / dt:.1f} Hz, "
+            f"estimates {iv['estimates'] / dt:.1f} Hz, skipped {iv['skipped']} "
+            f"(total {self.skipped}), gaps {self.sub.gaps.get('volume', 0)}, {lat_txt}"
+        )
+
+    def _maybe_status(self) -> None:
+        if self.status_interval_s <= 0:
+            return
+        if time.monotonic() - self._interval["t0"] >= self.status_interval_s:
+            self.log(self.status_line())
+            self._interval = self._new_interval()
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Loop until `stop` (or close()) is set."""
+        stop = stop or self._stop
+        while not stop.is_set() and not self._stop.is_set():
+            self.step(timeout_ms=50)
+
+    def _run_guarded(self) -> None:
+        try:
+            self.run()
+        except BaseException as e:  # surfaced by close() / .error, never lost silently
+            self.error = e
+            self.log(f"serve: stopped by {type(e).__name__}: {e}")
+
+    def start(self) -> EstimateService:
+        """Run the loop in a background thread (stop it with close())."""
+        self._thread = threading.Thread(
+            target=self._run_guarded, name="estimate-service", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+        if self._own_in:
+            self.sub.close()
+        if self._own_out:
+            self.pub.close()
+
+    def __enter__(self) -> EstimateService:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

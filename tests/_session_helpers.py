@@ -1,0 +1,63 @@
+"""Shared set-up for the session tests: fast approach settings and a one-call session runner."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from mocks.rig import config_overrides
+from rig.session import Session, SessionOptions, make_plans
+
+# the approach starts 0.3 mm above the surface at 1 mm/s: contact in well under a second
+FAST = {"session": {"approach_height_mm": 0.3, "approach_speed": 1.0}}
+
+
+def merged(*parts: dict) -> dict:
+    out: dict = {}
+    for p in parts:
+        for section, values in p.items():
+            out.setdefault(section, {}).update(values)
+    return out
+
+
+def run_session(
+    rig, out: Path, *, duration_s: float, seed: int = 7, overrides: dict | None = None,
+    experiments: int = 1, trajectory: str = "sine", on_start=None, clear_stops_as=None,
+) -> Session:  # fmt: skip
+    cfg = rig.config()
+    if overrides:
+        cfg = cfg.replace(**overrides)
+    opts = SessionOptions(
+        experiments=experiments, trajectory=trajectory, duration_s=duration_s, seed=seed
+    )
+    plans = make_plans(cfg, opts)
+    s = Session(
+        cfg,
+        plans,
+        out,
+        out.name,
+        quiet=True,
+        on_experiment_start=on_start,
+        clear_stops_as=clear_stops_as,
+    )
+    s.run()
+    return s
+
+
+def later(delay_s: float, fn) -> threading.Timer:
+    t = threading.Timer(delay_s, fn)
+    t.daemon = True
+    t.start()
+    return t
+
+
+def write_config(path: Path, endpoints: dict, *extra: dict) -> Path:
+    path.write_text(tomli_w.dumps(merged(config_overrides(endpoints), FAST, *extra)))
+    return path
+
+
+def interp_rows(t_query: np.ndarray, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.interp(t_query, t, rows[:, j]) for j in range(rows.shape[1])])

@@ -1,0 +1,335 @@
+"""The live display: its state, the terminal rendering, and the web page in headless Chromium.
+
+The page is driven with the Chrome DevTools protocol over a websocket. Chromium is required:
+`make test` installs Debian's package when missing, and without it these tests fail, never skip.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+from websockets.sync.client import connect as ws_connect
+
+from rig import bus
+from rig.bus import Message, Publisher
+from rig.display import DisplayServer, DisplayState, render_text
+
+CHROMIUM = "/usr/bin/chromium"
+CAUSE = "force_limit: tip force 1.62 N > 1.50 N (ft_sequence 4711)"
+
+
+# --- state and terminal ----------------------------------------------------------------------
+
+
+def msg(topic: str, header: dict) -> Message:
+    return Message(topic, header, None)
+
+
+def test_state_takes_measured_estimated_and_predicted_force():
+    st = DisplayState(window_s=10, oct_rate_hz=50.0)
+    t = st.epoch_ns + 1_000_000_000
+    st.apply(msg("wrench", bus.wrench_header(t, 1, 0, [0.3, 0.0, 0.4])))
+    st.apply(msg("wrench", {"t_ns": t + 2_000_000, "tip": [0.0, 0.6, 0.8]}))  # no force_n
+    st.apply(msg("estimate", bus.estimate_header(0, t, 7, 0, 0.45, 3_000_000, "resnet4d")))
+    st.apply(msg("estimate", bus.estimate_header(1, t, 7, 5, 0.55, 4_000_000, "resnet4d", 2)))
+    snap = st.snapshot(now_ns=t + 10_000_000)
+    assert snap["m"] == [(1.0, 0.5), (1.002, 1.0)]
+    assert snap["e"] == [(1.0, 0.45)]
+    assert snap["p"] == [(1.0 + 5 / 50.0, 0.55)]  # plotted at the time it predicts
+    assert snap["health"]["skipped"] == 2 and snap["health"]["latency_ms"]["last"] == 4.0
+
+
+def test_update_carries_only_new_samples_and_window_is_trimmed():
+    st = DisplayState(window_s=2)
+    t0 = st.epoch_ns
+    for i in range(5):
+        st.apply(msg("wrench", bus.wrench_header(t0 + i * 1_000_000_000, i, 0, [0, 0, 0.1])))
+    assert len(st.take_update(now_ns=t0 + 4_000_000_000)["m"]) == 5
+    st.apply(msg("wrench", bus.wrench_header(t0 + 5_000_000_000, 5, 0, [0, 0, 0.2])))
+    assert st.take_update(now_ns=t0 + 5_000_000_000)["m"] == [(5.0, 0.2)]
+    snap = st.snapshot(now_ns=t0 + 5_000_000_000)
+    assert [p[0] for p in snap["m"]] == [2.0, 3.0, 4.0, 5.0]  # window 2 s plus 1 s margin
+
+
+def test_limits_event_replaces_the_flag_limits():
+    st = DisplayState(limits={"force_limit_n": 2.0})
+    assert st.snapshot()["limits"]["force_limit_n"] == 2.0
+    detail = {"force_limit_n": 1.2, "estimate_limit_n": 1.1, "predict_limit_n": 1.3}
+    st.apply(msg("event", bus.event_header("limits", detail)))
+    assert st.snapshot()["limits"] == detail
+    with pytest.raises(ValueError, match="force_limit"):
+        DisplayState(limits={"force": 1.0})
+
+
+def test_stop_latches_with_its_cause_until_clear():
+    st = DisplayState()
+    st.apply(msg("event", bus.event_header("operator", "note")))
+    assert not st.snapshot()["latch"]["stopped"]
+    st.apply(
+        msg("event", bus.event_header("stop", {"cause": "estimate_limit", "frame_index": 812}))
+    )
+    latch = st.snapshot()["latch"]
+    assert latch["stopped"] and latch["cause"] == "estimate_limit (frame_index 812)"
+    st.apply(msg("event", bus.event_header("clear", "operator")))
+    assert not st.snapshot()["latch"]["stopped"]
+
+
+def test_terminal_display_shows_the_stopped_banner_and_its_cause():
+    st = DisplayState(limits={"force_limit_n": 1.5})
+    t = st.epoch_ns
+    for i in range(20):
+        st.apply(msg("wrench", bus.wrench_header(t + i * 2_000_000, i, 0, [0, 0, 0.08 * i])))
+    running = render_text(st.snapshot(), width=110)
+    assert "running" in running and "STOPPED" not in running
+    assert "measured" in running and "1.520" in running and "1.50" in running
+    st.apply(msg("event", bus.event_header("stop", CAUSE)))
+    stopped = render_text(st.snapshot(), width=110)
+    assert "STOPPED" in stopped and CAUSE in stopped
+    assert "rates" in stopped and "wrench" in stopped
+
+
+# --- the web server --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def live():
+    """A session-like bus and estimator endpoint, and a display server reading both."""
+    session = Publisher("tcp://127.0.0.1:0")
+    estimator = Publisher("tcp://127.0.0.1:0")
+    server = DisplayServer(session.endpoint, estimator.endpoint, port=0, force_limit=1.5)
+    url = server.start()
+    server.wait_connected(session)
+    server.wait_connected(estimator)
+    yield server, url, session, estimator
+    server.close()
+    session.close()
+    estimator.close()
+
+
+def test_server_serves_the_page_its_assets_and_state_on_loopback_only(live):
+    server, url, session, _ = live
+    assert url.startswith("http://127.0.0.1:")
+    page = urllib.request.urlopen(url, timeout=5).read().decode()
+    assert 'id="banner"' in page and "<canvas" in page and 'src="app.js"' in page
+    assert "http" not in page.replace(url, "")  # no CDN: every asset is local
+    for asset in ("app.js", "style.css"):
+        body = urllib.request.urlopen(url + asset, timeout=5).read().decode()
+        assert "http://" not in body and "https://" not in body
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(url + "missing", timeout=5)
+    assert e.value.code == 404
+    session.publish("wrench", bus.wrench_header(time.monotonic_ns(), 1, 0, [0, 0, 0.25]))
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        state = json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
+        if state["counts"]["measured"]:
+            break
+        time.sleep(0.05)
+    assert state["last"]["measured"] == 0.25 and state["limits"]["force_limit_n"] == 1.5
+
+
+def test_websocket_sends_a_snapshot_then_updates_at_the_configured_rate(live):
+    server, url, session, _ = live
+    with ws_connect(url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+        first = json.loads(ws.recv(timeout=5))
+        assert first["type"] == "snapshot"
+        session.publish("wrench", bus.wrench_header(time.monotonic_ns(), 1, 0, [0, 0, 0.3]))
+        t0 = time.monotonic()
+        updates = [json.loads(ws.recv(timeout=5)) for _ in range(12)]
+        elapsed = time.monotonic() - t0
+    assert all(u["type"] == "update" for u in updates)
+    assert any(u["m"] and u["m"][-1][1] == 0.3 for u in updates)
+    assert elapsed > 12 / server.update_hz * 0.5  # paced, not a flood
+
+
+# --- the page in headless Chromium -----------------------------------------------------------
+
+
+class DevTools:
+    """A minimal Chrome DevTools protocol client for one page target."""
+
+    def __init__(self, ws_url: str):
+        self._stack = contextlib.ExitStack()
+        self.ws = self._stack.enter_context(ws_connect(ws_url, open_timeout=10, max_size=None))
+        self._id = 0
+
+    def call(self, method: str, **params):
+        self._id += 1
+        self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            reply = json.loads(self.ws.recv(timeout=30))
+            if reply.get("id") == self._id:
+                if "error" in reply:
+                    raise RuntimeError(f"DevTools {method}: {reply['error']}")
+                return reply["result"]
+
+    def js(self, expression: str):
+        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        if "exceptionDetails" in r:
+            raise RuntimeError(f"page error in {expression!r}: {r['exceptionDetails']}")
+        return r["result"].get("value")
+
+    def wait_for(self, expression: str, timeout_s: float = 15.0):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            value = self.js(expression)
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise AssertionError(f"page: {expression!r} still {value!r} after {timeout_s} s")
+            time.sleep(0.1)
+
+    def close(self):
+        self._stack.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (os.path.exists(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
+        pytest.fail(
+            f"{CHROMIUM} not found: the display page is tested in headless Chromium; "
+            "install it with `make chromium` (make test does this) or "
+            "`apt-get install -y chromium`"
+        )
+    profile = Path(tempfile.mkdtemp(prefix="rig-chromium-"))
+    proc = subprocess.Popen(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--disable-dev-shm-usage",
+            "--window-size=1200,900",
+            f"--user-data-dir={profile}",
+            "--remote-debugging-port=0",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 60
+        while not (port_file.exists() and port_file.read_text().count("\n") >= 1):
+            if proc.poll() is not None:
+                pytest.fail(f"chromium exited with {proc.returncode}: {proc.stderr.read()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("chromium wrote no DevToolsActivePort in 60 s")
+            time.sleep(0.1)
+        port = int(port_file.read_text().splitlines()[0])
+        targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list").read())
+        page = next(t for t in targets if t["type"] == "page")
+        tools = DevTools(page["webSocketDebuggerUrl"])
+        tools.call("Page.enable")
+        yield tools
+        tools.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def open_page(browser: DevTools, url: str) -> None:
+    browser.call("Page.navigate", url=url)
+    browser.wait_for("document.readyState === 'complete' && !!document.getElementById('plot')")
+    browser.wait_for("document.body.dataset.connection === 'open'")
+
+
+class WrenchFeed:
+    """Publishes wrench messages at `rate_hz` from a thread, force rising 0.001 N per sample."""
+
+    def __init__(self, pub: Publisher, rate_hz: float = 200.0):
+        self.pub, self.rate_hz = pub, rate_hz
+        self.sent: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="test-wrench-feed")
+
+    def _run(self):
+        t0 = time.monotonic()
+        i = 0
+        while not self._stop.is_set():
+            f = round(0.001 * (i % 1000), 3)
+            self.pub.publish("wrench", bus.wrench_header(time.monotonic_ns(), i, 0, [0, 0, f], f))
+            self.sent.append(f)
+            i += 1
+            delay = t0 + i / self.rate_hz - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def test_page_loads_and_its_plot_advances_while_wrench_messages_arrive(browser, live):
+    server, url, session, estimator = live
+    open_page(browser, url)
+    assert browser.js("document.title").startswith("OCT force rig")
+    assert browser.js("document.getElementById('banner').hidden") is True
+    samples = "Number(document.getElementById('sample-count').textContent)"
+    frames = "Number(document.getElementById('plot-frames').textContent)"
+    image = "document.getElementById('plot').toDataURL()"
+    with WrenchFeed(session) as feed:
+        browser.wait_for(f"{samples} > 20")
+        n1, f1, img1 = browser.js(samples), browser.js(frames), browser.js(image)
+        estimator.publish(
+            "estimate", bus.estimate_header(0, time.monotonic_ns(), 9, 0, 0.42, 6_000_000, "m")
+        )
+        browser.wait_for(f"{samples} > {n1 + 100}")
+        n2, f2, img2 = browser.js(samples), browser.js(frames), browser.js(image)
+    assert n2 > n1 and f2 > f1 and img2 != img1  # data arrived, redrawn, the picture moved
+    # when the feed stops, the page holds every sample sent (all are inside its window)
+    deadline = time.monotonic() + 10
+    while (held := browser.js(samples)) != len(feed.sent):
+        assert time.monotonic() < deadline, f"page holds {held} samples, {len(feed.sent)} sent"
+        time.sleep(0.1)
+    last = feed.sent[-1]
+    assert browser.js("document.getElementById('last-measured').textContent") == f"{last:.3f}"
+    assert browser.js("document.getElementById('last-estimated').textContent") == "0.420"
+    assert browser.js("document.getElementById('limit-force').textContent") == "1.50"
+    assert "wrench" in browser.js("document.getElementById('health-rates').textContent")
+    assert "p99 6.0 ms" in browser.js("document.getElementById('health-latency').textContent")
+
+
+def test_page_shows_the_stopped_banner_with_its_cause_and_clears_it(browser, live):
+    server, url, session, _ = live
+    open_page(browser, url)
+    banner = "document.getElementById('banner')"
+    assert browser.js(f"{banner}.hidden") is True
+    limits = {"force_limit_n": 1.2, "estimate_limit_n": 1.1, "predict_limit_n": 1.3}
+    session.publish("event", bus.event_header("limits", limits))
+    browser.wait_for("document.getElementById('limit-force').textContent === '1.20'")
+    session.publish("event", bus.event_header("stop", CAUSE))
+    browser.wait_for(f"!{banner}.hidden")
+    text = browser.js(f"{banner}.innerText")
+    assert "STOPPED" in text and CAUSE in text
+    assert browser.js(f"getComputedStyle({banner}).display") != "none"
+    assert browser.js(f"{banner}.getBoundingClientRect().height") > 40
+    assert browser.js("document.body.dataset.latch") == "stopped"
+    session.publish("event", bus.event_header("clear", "operator"))
+    browser.wait_for(f"{banner}.hidden")
+    assert browser.js("document.body.dataset.latch") == "clear"

@@ -1,0 +1,309 @@
+"""The recorder: schema 1 exactly, labels, SWMR reading, crash safety, draining, input checks."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from _recorder_helpers import SHAPE, make_writer, vol, wr
+
+from recorder import open_experiment
+from recorder.recorder import Recorder
+from recorder.sync import Labeler, label_volumes
+from recorder.writer import WriterError
+
+MS = 1_000_000
+P = 2 * MS  # wrench period, 500 Hz
+
+SCHEMA = {
+    "oct/volume": ("uint16", (0, 32, 32, 430)),
+    "oct/t_ns": ("int64", (0,)),
+    "oct/t_recv_ns": ("int64", (0,)),
+    "oct/frame_index": ("int64", (0,)),
+    "force/counts": ("int32", (0, 6)),
+    "force/status": ("uint32", (0,)),
+    "force/rdt_sequence": ("uint32", (0,)),
+    "force/ft_sequence": ("uint32", (0,)),
+    "force/t_ns": ("int64", (0,)),
+    "force/t_recv_ns": ("int64", (0,)),
+    "force/wrench": ("float64", (0, 6)),
+    "force/tip": ("float64", (0, 3)),
+    "hexapod/pose": ("float64", (0, 6)),
+    "hexapod/t_ns": ("int64", (0,)),
+    "hexapod/target": ("float64", (0, 6)),
+    "label/force": ("float32", (0,)),
+    "label/force_vector": ("float32", (0, 3)),
+    "label/valid": ("bool", (0,)),
+}
+ROOT_ATTRS = {
+    "schema", "created_utc", "session_id", "experiment_index", "software_version",
+    "rig_config", "trajectory", "status", "counters",
+}  # fmt: skip
+
+
+@pytest.fixture
+def path(tmp_path):
+    return tmp_path / "exp-000.h5"
+
+
+@pytest.mark.parametrize("compression", ["none", "lzf", "gzip"])
+def test_a_new_file_holds_every_schema_1_dataset_before_any_append(path, compression):
+    w = make_writer(path, volume_shape=(32, 32, 430), compression=compression)
+    try:
+        with h5py.File(path, "r", libver="latest", swmr=True) as f:
+            found = {}
+            f.visititems(lambda n, o: found.update({n: o}) if isinstance(o, h5py.Dataset) else None)
+            assert sorted(found) == sorted([*SCHEMA, "events"])
+            for name, (dtype, shape) in SCHEMA.items():
+                assert (str(found[name].dtype), found[name].shape) == (dtype, shape), name
+                assert found[name].maxshape[0] is None, name
+                assert "units" in found[name].attrs, name
+            ev = found["events"].dtype
+            assert ev.names == ("t_ns", "kind", "detail") and ev["t_ns"] == np.int64
+            vol_ds = found["oct/volume"]
+            assert vol_ds.chunks == (1, 32, 32, 430)
+            assert vol_ds.compression == (None if compression == "none" else compression)
+            assert found["force/tip"].attrs["units"] == "N"
+            assert found["hexapod/t_ns"].attrs["units"] == "ns"
+            assert ROOT_ATTRS <= set(f.attrs)
+            assert int(f.attrs["schema"]) == 1
+            assert f.attrs["status"] == "recording"
+    finally:
+        w.close("complete")
+
+
+def test_labels_interpolate_linearly_between_bracketing_samples():
+    wt = np.arange(0, 100 * P, P, dtype=np.int64)
+    tip = np.stack([1e-9 * wt, -2e-9 * wt, np.full(len(wt), 0.5)], axis=1)
+    vt = np.array([0, 3 * MS, 7_777_777, 99 * P], np.int64)
+    mag, vec, valid = label_volumes(vt, wt, tip, P)
+    assert valid.all()
+    expect = np.stack([1e-9 * vt, -2e-9 * vt, np.full(4, 0.5)], axis=1)
+    assert np.allclose(vec, expect, atol=1e-6)
+    assert np.allclose(mag, np.linalg.norm(expect, axis=1), atol=1e-6)
+    assert mag.dtype == np.float32 and vec.dtype == np.float32
+
+
+def test_labels_across_a_gap_wider_than_two_periods_are_invalid_never_invented():
+    wt = np.array([0, P, 2 * P, 4 * P, 7 * P + 1, 8 * P], np.int64)  # 2P gap ok, >2P not
+    tip = np.ones((len(wt), 3))
+    vt = np.array([-1, P // 2, 3 * P, 5 * P, 7 * P + 1, 8 * P, 8 * P + 1], np.int64)
+    mag, vec, valid = label_volumes(vt, wt, tip, P)
+    assert valid.tolist() == [False, True, True, False, True, True, False]
+    assert np.isnan(mag[~valid]).all() and np.isnan(vec[~valid]).all()
+    assert np.allclose(mag[valid], np.sqrt(3))
+
+
+def test_labels_sort_reordered_wrench_samples_first():
+    wt = np.array([0, 2 * P, P, 3 * P], np.int64)
+    tip = np.array([[0, 0, 0], [0, 0, 2], [0, 0, 1], [0, 0, 3]], float)
+    mag, _, valid = label_volumes(np.array([P + P // 2]), wt, tip, P)
+    assert valid[0] and mag[0] == pytest.approx(1.5)
+
+
+def test_online_labeler_waits_for_the_wrench_stream_then_matches_the_batch_labels():
+    lab = Labeler(P, latency_ns=10 * MS)
+    lab.add_volume(5 * MS, "a")
+    lab.add_volume(9 * MS, "b")
+    for k in range(3):  # samples at 0, 2, 4 ms: nothing has passed 5 ms yet
+        lab.add_wrench(k * P, (0, 0, k))
+    assert lab.ready(now_ns=6 * MS) == []
+    lab.add_wrench(3 * P, (0, 0, 3))
+    out = lab.ready(now_ns=7 * MS)
+    assert [o[0] for o in out] == ["a"] and out[0][3] is True
+    assert out[0][1] == pytest.approx(2.5)
+    # "b" never gets a sample after it: decided invalid once 2 periods + latency have passed
+    assert lab.ready(now_ns=9 * MS + 2 * P + 10 * MS) == []
+    out = lab.ready(now_ns=9 * MS + 2 * P + 10 * MS + 1)
+    assert [o[0] for o in out] == ["b"] and out[0][3] is False and np.isnan(out[0][1])
+
+
+def test_recorder_writes_every_stream_with_labels_in_step_with_volumes(path):
+    rec = Recorder(make_writer(path), wrench_period_ns=P).start()
+    t0 = 10**12
+    for k in range(500):
+        rec.put_wrench(wr(k, t0 + k * P), tip=(0.0, 0.0, 0.001 * k), wrench=(1, 2, 3, 4, 5, 6))
+    for i in range(60):
+        rec.put_volume(vol(i, t0 + i * 16_666_667 + MS))
+    for j in range(25):
+        rec.put_pose(t0 + j * 40 * MS, [0, 0, -j, 0, 0, 0], [0, 0, -j - 1, 0, 0, 0])
+    rec.put_event(t0, "operator", "started")
+    counters = rec.close("stopped: force limit")
+    with open_experiment(path) as e:
+        assert (e.n_volumes, e.n_labels, e.n_wrench, e.n_poses) == (60, 60, 500, 25)
+        assert e.status == "stopped: force limit"
+        assert e["oct/frame_index"].tolist() == list(range(60))
+        assert e.volume(7)[0, 0, 0] == 7 and e.volume(7).shape == SHAPE
+        vt = e["oct/t_ns"]
+        assert np.allclose(e["label/force"], 0.001 * (vt - t0) / P, atol=1e-6)
+        assert e["label/valid"].all()
+        assert np.allclose(e["force/wrench"][0], [1, 2, 3, 4, 5, 6])
+        assert e["force/counts"][3].tolist() == [3, -3, 6, 0, 0, 0]
+        assert e["hexapod/target"][2].tolist() == [0, 0, -3, 0, 0, 0]
+        assert e.events == [(t0, "operator", "started")]
+        assert e.counters == counters
+        assert counters["volume"]["written"] == 60 and counters["labels"]["valid"] == 60
+        assert e.trajectory == {"kind": "sine", "amplitude_mm": 1.5}
+        assert e.config_text.startswith("[tool]")
+        assert (e.session_id, e.experiment_index, e.software_version) == ("s1", 3, "0.1.0")
+
+
+def test_close_drains_everything_already_received(path):
+    rec = Recorder(make_writer(path), wrench_period_ns=P, queue_size=100_000).start()
+    for k in range(5000):
+        rec.put_wrench(wr(k, k * P), tip=(0, 0, 0))
+    for i in range(200):
+        rec.put_volume(vol(i, i * 16 * MS))
+    counters = rec.close("complete")  # at once: most of it is still queued
+    assert counters["wrench"]["received"] == 5000 and counters["wrench"]["dropped"] == 0
+    with open_experiment(path) as e:
+        assert (e.n_wrench, e.n_volumes, e.n_labels) == (5000, 200, 200)
+        assert e.status == "complete"
+    assert rec.put_volume(vol(201, 0)) is False  # after close: refused and counted
+    assert rec.counters["volume"]["dropped"] == 1
+
+
+def test_a_full_queue_drops_without_blocking_and_counts_the_drops(path):
+    rec = Recorder(make_writer(path), queue_size=16)  # writer thread not started: nothing drains
+    t = time.monotonic()
+    accepted = [rec.put_wrench(wr(k, k * P), tip=(0, 0, 0)) for k in range(20)]
+    assert time.monotonic() - t < 5  # generous: the point is that put never waits for space
+    assert accepted == [True] * 16 + [False] * 4
+    assert (rec.counters["wrench"]["received"], rec.counters["wrench"]["dropped"]) == (16, 4)
+    rec.close("complete")
+    with open_experiment(path) as e:
+        assert e.n_wrench == 16
+        assert e.counters["wrench"]["dropped"] == 4
+
+
+def test_sequence_gaps_are_counted_and_recorded_as_events(path):
+    rec = Recorder(make_writer(path), wrench_period_ns=P).start()
+    for k in [0, 1, 2, 6, 7, 0xFFFFFFFF]:
+        rec.put_wrench(wr(k, k * P), tip=(0, 0, 0))
+    for i in [0, 1, 3]:
+        rec.put_volume(vol(i, i * 16 * MS))
+    counters = rec.close("complete")
+    assert counters["wrench"]["gaps"] == 3 + (0xFFFFFFFF - 8)
+    assert counters["volume"]["gaps"] == 1
+    with open_experiment(path) as e:
+        gaps = [d for _, k, d in e.events if k == "gap"]
+        assert "wrench: 3 missing after 2" in gaps and "volume: 1 missing after 1" in gaps
+
+
+def test_bad_input_names_the_field_and_leaves_the_file_consistent(path):
+    w = make_writer(path)
+    w.append_volume(0, 1, 2, np.zeros(SHAPE, np.uint16))
+    with pytest.raises(WriterError, match=r"oct/volume: shape \(8, 8, 63\), expected \(8, 8, 64\)"):
+        w.append_volume(1, 1, 2, np.zeros((8, 8, 63), np.uint16))
+    with pytest.raises(WriterError, match="oct/volume: dtype float32, expected uint16"):
+        w.append_volume(1, 1, 2, np.zeros(SHAPE, np.float32))
+    with pytest.raises(WriterError, match=r"force/counts: shape \(5,\), expected \(6,\)"):
+        w.append_wrench(1, 2, 3, 4, 0, [1, 2, 3, 4, 5], [0.0] * 6, [0.0] * 3)
+    with pytest.raises(WriterError, match="force/counts: dtype float64, expected an integer"):
+        w.append_wrench(1, 2, 3, 4, 0, [1.5] * 6, [0.0] * 6, [0.0] * 3)
+    with pytest.raises(WriterError, match=r"hexapod/pose: shape \(5,\)"):
+        w.append_pose(1, [0] * 5, [0] * 6)
+    with pytest.raises(WriterError, match=r"force/tip: shape \(4, 3\), expected \(3, 3\)"):
+        w.append_wrenches([1, 2, 3], [1, 2, 3], [1, 2, 3], [1, 2, 3], [0] * 3,
+                          np.zeros((3, 6), int), np.zeros((3, 6)), np.zeros((4, 3)))  # fmt: skip
+    w.append_wrench(1, 2, 3, 4, 0, [1, 2, 3, 4, 5, 6], [0.0] * 6, [0.0] * 3)
+    with pytest.raises(WriterError, match="status = 'done'"):
+        w.close("done")
+    w.close("complete")
+    with open_experiment(path) as e:
+        assert (e.n_volumes, e.n_wrench, e.n_poses) == (1, 1, 0)
+        with h5py.File(path, "r") as f:  # no column got a row the others did not
+            assert {f[n].shape[0] for n in SCHEMA if n.startswith("force/")} == {1}
+
+
+def test_recorder_rejects_a_malformed_volume_with_an_error_event_and_keeps_recording(path):
+    rec = Recorder(make_writer(path), wrench_period_ns=P).start()
+    for k in range(50):
+        rec.put_wrench(wr(k, k * P), tip=(0, 0, 0))
+    rec.put_volume(vol(0, 10 * MS))
+    rec.put_volume(vol(1, 20 * MS, shape=(8, 8, 32)))
+    rec.put_volume(vol(2, 30 * MS))
+    counters = rec.close("complete")
+    assert counters["volume"]["rejected"] == 1 and counters["volume"]["written"] == 2
+    with open_experiment(path) as e:
+        assert e["oct/frame_index"].tolist() == [0, 2]
+        errors = [d for _, k, d in e.events if k == "error"]
+        assert len(errors) == 1 and "oct/volume: shape (8, 8, 32)" in errors[0]
+
+
+@pytest.fixture
+def writer_process(path):
+    helper = Path(__file__).with_name("_recorder_helpers.py")
+    proc = subprocess.Popen(
+        [sys.executable, str(helper), str(path)], stdout=subprocess.PIPE, text=True
+    )
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(10)
+    proc.stdout.close()
+
+
+def _read_puts(proc, until_frame: int) -> list[tuple[int, int]]:
+    puts = []
+    for line in proc.stdout:
+        _, i, t = line.split()
+        puts.append((int(i), int(t)))
+        if int(i) >= until_frame:
+            return puts
+    raise AssertionError(f"writer process ended early (rc {proc.poll()})")
+
+
+def test_reader_sees_a_file_grow_while_another_process_writes_it(path, writer_process):
+    _read_puts(writer_process, 40)
+    with open_experiment(path) as e:
+        first = e.n_volumes
+        assert e.status == "recording"
+        _read_puts(writer_process, 100)
+        e.refresh()
+        assert e.n_volumes > first > 0
+        assert e.n_labels == e.n_volumes or e.n_labels == e.n_volumes - 1
+        assert e.n_wrench > 8 * e.n_volumes
+
+
+def test_blosc_compressed_volumes_read_back_exactly(path):
+    pytest.importorskip("hdf5plugin")
+    w = make_writer(path, compression="blosc-zstd")
+    data = np.random.default_rng(1).integers(0, 4000, SHAPE, dtype=np.uint16)
+    w.append_volume(0, 1, 2, data)
+    w.close("complete")
+    with open_experiment(path) as e:
+        assert np.array_equal(e.volume(0), data)
+
+
+def test_unknown_compression_is_refused_by_name(path):
+    with pytest.raises(WriterError, match="compression = 'zip'"):
+        make_writer(path, compression="zip")
+
+
+def test_sigkill_leaves_a_readable_file_with_everything_up_to_one_second_before(
+    path, writer_process
+):
+    puts = _read_puts(writer_process, 150)  # 2.5 s of recording
+    os.kill(writer_process.pid, signal.SIGKILL)
+    t_kill = time.monotonic_ns()
+    writer_process.wait(10)
+    with open_experiment(path) as e:
+        frames = e["oct/frame_index"].tolist()
+        assert frames == list(range(len(frames)))
+        due = [i for i, t in puts if t <= t_kill - 1_000_000_000]
+        assert len(due) >= 60
+        assert set(due) <= set(frames)
+        assert e.status == "recording"  # never closed
+        assert e.n_wrench >= 500
+        assert np.allclose(e.volume(len(frames) - 1), len(frames) - 1)
+        assert e["label/valid"][: len(due)].all()
+        json.dumps(e.counters)

@@ -1,0 +1,208 @@
+"""The streaming estimator (inference.runtime) computes what the plain model computes.
+
+Models are random-init with randomised batch-norm statistics (so folding BN is not a no-op);
+frames are raw uint16 volumes, preprocessed exactly as the training datasets do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from inference import models
+from inference import preprocess as pp
+from inference.runtime import StreamingEstimator, flops_per_estimate, resolve_bf16
+from mocks.oct.render import Surface, render
+
+SHAPE = (32, 32, 430)
+
+
+def _randomise_bn(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            n = m.num_features
+            m.running_mean.copy_((torch.rand(n, generator=g) - 0.5) * 0.2)
+            m.running_var.copy_(0.5 + 1.5 * torch.rand(n, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
+            m.bias.data.copy_((torch.rand(n, generator=g) - 0.5) * 0.2)
+    return model.eval()
+
+
+def _model(name: str, history: int = 6, seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    return _randomise_bn(models.build(name, history=history), seed)
+
+
+def _raw(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 65535, SHAPE, dtype=np.uint16) for _ in range(n)]
+
+
+def _dataset_frame(raw: np.ndarray, representation: str) -> np.ndarray:
+    """The training datasets' preprocessing (inference.data), numpy path."""
+    base = representation.removesuffix("1")
+    if base == "volume":
+        return pp.normalize_minmax(pp.downsample_depth(raw))
+    d = pp.depth_map(raw)
+    return d if base == "depth" else pp.pseudo_volume(d)
+
+
+def _plain_forward(model, frames: list[np.ndarray]) -> float:
+    x = torch.from_numpy(np.stack(frames)).float()
+    with torch.inference_mode():
+        return float(model.eval()(x[None] if x.dim() > 1 else x)[0])
+
+
+# one ResNet4D (stem taps cached), recurrent models (per-frame CNN / input convs cached), spatial
+# and spatio-temporal models on depth maps (plain forward of the window), a single-frame model
+STREAMED = [
+    ("resnet4d", "stem-taps"),
+    ("facresnet4d", "frames"),
+    ("resnet3d-gru", "frames"),
+    ("cgru-resnet3d", "frames"),
+    ("clstm-resnet2d", "frames"),
+    ("resnet3d-st", "window"),
+    ("resnet3d-s", "single"),
+]
+
+
+@pytest.mark.parametrize("name,mode", STREAMED)
+def test_streaming_fp32_equals_plain_forward_of_each_window(name, mode):
+    model = _model(name)
+    est = StreamingEstimator(model, bf16=False)
+    assert est.mode == mode
+    raw = _raw(8 if name != "cgru-resnet3d" else 7)
+    rep = models.INPUTS[name]
+    frames = [_dataset_frame(r, rep) for r in raw]
+    p = est.history
+    checked = 0
+    for i, r in enumerate(raw):
+        est.push(r, frame_index=i, t_ns=i * 16_666_667)
+        assert est.ready() == (i + 1 >= p)
+        if not est.ready():
+            continue
+        window = frames[i + 1 - p : i + 1]
+        want = _plain_forward(model, window[-1] if p == 1 else window)
+        got = est.estimate()
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-7 * max(1.0, abs(want)))
+        checked += 1
+    assert checked == len(raw) - p + 1
+
+
+def _sine_session(n: int, seed: int = 3) -> tuple[list[np.ndarray], np.ndarray]:
+    """Rendered volumes of a sine indentation (0 .. 0.4 mm) and a force label proportional to it."""
+    t = np.arange(n) / 60.0
+    depth = 0.2 * (1 - np.cos(2 * np.pi * 1.5 * t))
+    vols = [render(Surface(indentation_mm=float(d)), seed=seed) for d in depth]
+    return vols, (depth * 2.5).astype(np.float32)  # 2.5 N/mm, a phantom-like stiffness
+
+
+def _fit_head(model, vols, labels) -> None:
+    """Least-squares fit of the model's last linear unit to the labels (random-init features),
+    so that its output varies like a trained model's: the spread bf16 errors are judged by."""
+    est = StreamingEstimator(model, bf16=False)
+    feats, ys = [], []
+    hook = est.net.fc.register_forward_pre_hook(lambda m, a: feats.append(a[0][0].double()))
+    for i, v in enumerate(vols):
+        est.push(v, i, 0)
+        if est.ready():
+            est.estimate()
+            ys.append(labels[i])
+    hook.remove()
+    a = torch.stack(feats)
+    a = torch.cat([a, torch.ones(len(a), 1, dtype=a.dtype)], 1)
+    y = torch.tensor(ys, dtype=torch.float64)
+    ridge = 1e-3 * a.pow(2).sum(0).mean()
+    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=a.dtype), a.T @ y)
+    with torch.no_grad():
+        model.fc.weight.copy_(w[:-1].float()[None])
+        model.fc.bias.copy_(w[-1:].float())
+
+
+@pytest.mark.parametrize("name", ["resnet4d", "cgru-resnet3d"])
+def test_bf16_estimates_stay_within_one_percent_of_the_label_spread(name):
+    vols, labels = _sine_session(20)
+    model = _model(name)
+    _fit_head(model, vols, labels)
+    fp32 = StreamingEstimator(model, bf16=False)
+    bf16 = StreamingEstimator(model, bf16=True)
+    assert bf16.bf16 and not fp32.bf16
+    a, b = [], []
+    for i, v in enumerate(vols):
+        fp32.push(v, i, 0)
+        bf16.push(v, i, 0)
+        if fp32.ready():
+            a.append(fp32.estimate())
+            b.append(bf16.estimate())
+    a, b = np.array(a), np.array(b)
+    assert np.std(a) > 0.5 * np.std(labels[5:])  # the fitted head really follows the force
+    assert np.max(np.abs(b - a)) <= 0.01 * np.std(labels)
+
+
+def test_reset_and_a_restarted_frame_index_start_a_fresh_window():
+    model = _model("resnet4d")
+    est = StreamingEstimator(model, bf16=False)
+    a, b = _raw(6, seed=1), _raw(6, seed=2)
+    for i, r in enumerate(a):
+        est.push(r, i, 0)
+    assert est.ready()
+    est.reset()
+    for i, r in enumerate(b[:5]):
+        est.push(r, 100 + i, 0)
+        assert not est.ready()  # no frame of experiment a fills the window
+    est.push(b[5], 105, 0)
+    want = _plain_forward(model, [_dataset_frame(r, "volume") for r in b])
+    assert est.estimate() == pytest.approx(want, rel=1e-5)
+    # a frame index that does not grow (a new experiment) resets by itself
+    est.push(a[0], 0, 0)
+    assert est.restarts == 1 and not est.ready()
+
+
+def test_missing_frame_indices_are_counted_as_gaps():
+    est = StreamingEstimator(_model("resnet3d-s"), bf16=False)
+    for i in (0, 1, 4, 5, 9):
+        est.push(_raw(1, seed=i)[0], i, 0)
+    assert est.gaps == 2 + 3
+    assert est.restarts == 0
+
+
+@pytest.mark.parametrize(
+    "name,pseudo,p,f", [("cgru-resnet2d", False, 4, 2), ("resnet4d", True, 6, 1)]
+)
+def test_checkpoint_round_trip_through_from_checkpoint(tmp_path, name, pseudo, p, f):
+    from inference.data import Preprocessing, representation_for
+    from inference.train import TrainConfig, build_checkpoint
+
+    model = _model(name, history=p)
+    cfg = TrainConfig(data=["x"], model=name, out=str(tmp_path / "m.pt"), p=p, f=f, pseudo=pseudo)
+    rep = representation_for(models.INPUTS[name], pseudo)
+    ckpt = build_checkpoint(cfg, model.state_dict(), rep, Preprocessing(), ["a"], [], {})
+    torch.save(ckpt, cfg.out)
+
+    est = StreamingEstimator.from_checkpoint(cfg.out, "cpu", bf16=False)
+    assert (est.model_name, est.history, est.horizon, est.representation) == (name, p, f, rep)
+    raw = _raw(p + 1, seed=5)
+    for i, r in enumerate(raw):
+        est.push(r, i, 0)
+    want = _plain_forward(model, [_dataset_frame(r, rep) for r in raw[1:]])
+    assert est.estimate() == pytest.approx(want, rel=1e-5)
+
+
+def test_resnet4d_per_frame_reuse_halves_the_work_per_estimate():
+    est = StreamingEstimator(_model("resnet4d"), bf16=False)
+    for i, r in enumerate(_raw(6)):
+        est.push(r, i, 0)
+    fl = flops_per_estimate(est)
+    assert 0.9e9 < fl["window_forward"] < 1.3e9  # "about 1 GFLOP per estimate"
+    # the stem (5 taps of 5x5x5 over 6 frames) is about 45 % of the window; 1 frame of it is left
+    assert fl["estimate"] < 0.6 * fl["window_forward"]
+    assert fl["push"] == pytest.approx(fl["window_forward"] - fl["estimate"], rel=0.3)
+
+
+def test_bf16_auto_follows_the_device_and_rejects_unknown_values():
+    assert resolve_bf16(False, torch.device("cpu")) is False
+    assert resolve_bf16(True, torch.device("cpu")) is True
+    with pytest.raises(ValueError, match="bf16 = 'yes'"):
+        resolve_bf16("yes", torch.device("cpu"))

@@ -1,0 +1,241 @@
+"""Acquisition sessions on the mock rig, measured against the mock's truth file.
+
+One recorded 10 s session (module fixture) serves the count, synchronisation, label and tip-frame
+assertions; the fault cases (hexapod disconnect, kill -9, a malformed config) run their own.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+from scipy.spatial.transform import Rotation
+
+from mocks.rig import start_mock_rig
+from mocks.truth import open_truth
+from recorder import open_experiment
+from recorder.transform import TipTransform
+from rig.session import SessionOptions
+from rig.session import run_session as run_session_cli
+from tests._session_helpers import FAST, interp_rows, later, run_session, write_config
+
+pytest_plugins = ["mocks.pytest_plugin"]
+
+G = 9.80665
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A 10 s sine session on the default mock rig (clock offsets, 100 ppm drift, 1 ms jitter)."""
+    tmp = tmp_path_factory.mktemp("session")
+    rig = start_mock_rig(tmp, overrides=FAST)
+    try:
+        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7,
+                        overrides={"safety": {"force_limit_n": 8.0}})  # fmt: skip
+        truth_path = rig.truth_path
+        tool = rig.cfg["tool"]
+    finally:
+        rig.close()
+    r = s.results[0]
+    e = open_experiment(r.path)
+    yield {"session": s, "result": r, "exp": e, "truth": open_truth(truth_path), "tool": tool}
+    e.close()
+
+
+def _truth_mid(truth, frame_index: np.ndarray) -> np.ndarray:
+    idx = np.searchsorted(truth["oct/frame_index"], frame_index)
+    assert np.array_equal(truth["oct/frame_index"][idx], frame_index)
+    return truth["oct/t_mid_ns"][idx]
+
+
+def test_default_mock_clocks_are_offset_drifting_and_jittered(recorded):
+    m = recorded["session"].cfg["mock"]
+    assert all(o != 0 for o in m["clock_offset_ns"])
+    assert [abs(d) for d in m["clock_drift_ppm"]] == [100.0, 100.0]
+    assert m["jitter_ns"] == 1_000_000
+
+
+def test_ten_second_session_has_600_volumes_and_5000_wrench_samples_without_drops(recorded):
+    r, e = recorded["result"], recorded["exp"]
+    assert r.status == "complete" and e.status == "complete"
+    assert 594 <= e.n_volumes <= 606
+    assert 4950 <= e.n_wrench <= 5050
+    c = e.counters
+    for stream in ("volume", "wrench", "pose"):
+        assert c[stream]["dropped"] == 0, c
+    assert c["volume"]["gaps"] == 0 and c["wrench"]["gaps"] == 0
+    assert np.all(np.diff(e["oct/frame_index"]) == 1)
+    assert r.volumes == e.n_volumes and r.wrenches == e.n_wrench
+
+
+def test_volume_times_match_the_true_mid_acquisition_times(recorded):
+    e, truth = recorded["exp"], recorded["truth"]
+    err_ns = e["oct/t_ns"] - _truth_mid(truth, e["oct/frame_index"])
+    rms_ms = float(np.sqrt(np.mean(err_ns.astype(float) ** 2))) / 1e6
+    assert rms_ms <= 0.5, f"volume time RMS error {rms_ms:.3f} ms (mean {err_ns.mean() / 1e6:.3f})"
+
+
+def test_labels_match_the_true_tip_force_within_5_mN(recorded):
+    e, truth = recorded["exp"], recorded["truth"]
+    t_mid = _truth_mid(truth, e["oct/frame_index"]).astype(float)
+    true = np.linalg.norm(
+        interp_rows(t_mid, truth["tip/t_ns"].astype(float), truth["tip/force"]), axis=1
+    )
+    valid = e["label/valid"]
+    assert valid.mean() > 0.95
+    assert np.all(np.isnan(e["label/force"][~valid]))
+    mae_mn = 1000 * float(np.mean(np.abs(e["label/force"][valid] - true[valid])))
+    assert mae_mn <= 5.0, f"label MAE {mae_mn:.2f} mN against the true tip force"
+
+
+def test_tip_frame_forces_match_the_truth_for_a_tilted_tool(recorded):
+    e, truth, tool, r = recorded["exp"], recorded["truth"], recorded["tool"], recorded["result"]
+    uvw = r.plan.orientation_deg
+    assert max(abs(a) for a in uvw) > 1.0  # the drawn orientation really tilts the tool
+    seq = e["force/ft_sequence"]
+    j = np.searchsorted(truth["netft/ft_sequence"], seq)
+    assert np.array_equal(truth["netft/ft_sequence"][j], seq)
+    true_sensor = truth["netft/wrench_true"][j, :3]
+    # gravity of the tool in the sensor frame, computed here independently (scipy's intrinsic
+    # XYZ Euler angles are PI's U -> V -> W)
+    r_ws = Rotation.from_euler("XYZ", uvw, degrees=True).as_matrix()
+    gravity = r_ws.T @ np.array([0.0, 0.0, -tool["mass_kg"] * G])
+    r_tip = TipTransform.from_tool(tool).r
+    expected = (true_sensor - gravity) @ r_tip.T
+    err = e["force/tip"] - expected
+    assert np.all(np.abs(err.mean(axis=0)) < 0.002), err.mean(axis=0)  # bias and gravity gone
+    assert np.all(np.sqrt((err**2).mean(axis=0)) < 0.006)  # what is left is the sensor noise
+    contact = np.linalg.norm(expected, axis=1) > 0.1
+    assert contact.sum() > 500  # the needle really pressed in during the experiment
+
+
+def test_events_trajectory_and_config_are_stored(recorded):
+    e, r = recorded["exp"], recorded["result"]
+    kinds = [k for _, k, _ in e.events]
+    assert kinds[0] == "start" and "devices" in kinds
+    traj = e.trajectory
+    assert traj["kind"] == "sine" and traj["plan"]["index"] == 0
+    assert traj["plan"]["depth_mm"] == pytest.approx(r.plan.depth_mm)
+    assert 1.0 <= traj["plan"]["depth_mm"] <= 3.0
+    assert "[safety]" in e.config_text and e.session_id == "s"
+    assert e.n_poses > 200  # POS? sampled at 25 Hz for 10 s
+
+
+def test_commanded_and_measured_motion_agree_along_the_needle(recorded):
+    e = recorded["exp"]
+    pose, target = e["hexapod/pose"], e["hexapod/target"]
+    lag = np.abs(pose[:, :3] - target[:, :3]).max()
+    assert lag < 0.1  # mm: the platform follows the streamed targets
+    assert np.ptp(pose[:, 2]) > 0.9  # it really moved 1-3 mm deep along the needle
+
+
+def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
+    s = run_session(
+        mock_rig, tmp_path / "d", duration_s=6.0, overrides=FAST,
+        on_start=lambda sess, plan: later(1.0, mock_rig.hexapod.drop_clients),
+    )  # fmt: skip
+    r = s.results[0]
+    assert r.status.startswith("aborted: hexapod connection lost"), r.status
+    assert s.failure and "hexapod" in s.failure
+    with open_experiment(r.path) as e:
+        assert e.status == r.status
+        assert e.n_volumes > 40  # what was recorded before the loss is kept
+        assert any(k == "stop" and "hexapod error" in d for _, k, d in e.events)
+    assert not any(t.name == "executor" and t.is_alive() for t in threading.enumerate())
+
+
+def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
+    cfg = write_config(
+        tmp_path / "rig.toml", mock_rig.endpoints, {"session": {"depth_max_mm": -1.0}}
+    )
+    code = run_session_cli(SessionOptions(config_path=cfg, out=tmp_path / "out", quiet=True))
+    assert code == 2
+    time.sleep(0.2)
+    assert mock_rig.hexapod is not None and mock_rig.hexapod.command_log == []
+    assert not (tmp_path / "out").exists()
+
+
+def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints)
+    out = tmp_path / "runs"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
+           "--out", str(out), "--session-id", "k", "--quiet", "--seed", "3"]  # fmt: skip
+    log = tmp_path / "session.log"
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+    path = out / "k" / "exp-000.h5"
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:  # until about 3 s of volumes are on disk
+            if path.exists():
+                try:
+                    with open_experiment(path) as e:
+                        if e.n_volumes > 180:
+                            break
+                except (OSError, ValueError, KeyError):
+                    pass
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        else:
+            pytest.fail("the session wrote no volumes in time")
+        time.sleep(0.37)
+        proc.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic_ns()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    mock_rig.truth.flush()
+    truth = open_truth(mock_rig.truth_path)
+    with open_experiment(path) as e:
+        assert e.status == "recording"  # killed: never closed
+        fi = e["oct/frame_index"]
+        assert len(fi) > 0 and np.all(np.diff(fi) == 1)
+        sent = truth["oct/frame_index"][
+            (truth["oct/t_send_ns"] <= t_kill - 1_000_000_000) & (truth["oct/frame_index"] >= fi[0])
+        ]
+        missing = np.setdiff1d(sent, fi)
+        assert missing.size == 0, f"{missing.size} volumes sent > 1 s before the kill are missing"
+        assert e.n_wrench > 0 and e.n_labels >= e.n_volumes - 1  # a label may trail its volume
+
+
+def test_the_demo_command_line_is_accepted():
+    import argparse
+
+    from rig.commands import session as cmd
+
+    p = argparse.ArgumentParser()
+    cmd.add_arguments(p)
+    a = p.parse_args(
+        "--mock --experiments 2 --duration 10 --out runs --truth runs/t.h5 --plot".split()
+    )
+    assert a.mock and a.experiments == 2 and a.duration == 10 and a.plot
+    assert a.truth == Path("runs/t.h5")
+
+
+def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path):
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(tomli_w.dumps(FAST))
+    out, truth = tmp_path / "runs", tmp_path / "runs" / "truth.h5"
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg),
+           "--experiments", "1", "--duration", "2", "--out", str(out), "--truth", str(truth),
+           "--plot", "--session-id", "m", "--quiet", "--seed", "5", "--force-limit", "8"]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    exp = out / "m" / "exp-000.h5"
+    assert str(out / "m") in p.stdout.replace("\n", "") and "truth file" in p.stdout
+    assert (out / "m" / "exp-000.png").stat().st_size > 10_000
+    with open_experiment(exp) as e:
+        assert e.status == "complete" and 110 <= e.n_volumes <= 130
+    t = open_truth(truth)  # the child closed its truth file: complete and readable
+    assert len(t["oct/frame_index"]) > e.n_volumes and "#24" not in set(t["hexapod/command"])
+    assert "ready" not in p.stderr
