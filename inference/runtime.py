@@ -112,14 +112,19 @@ class LowpConv(nn.Module):
         self.dtype = dtype
         self._fn = torch.nn.functional.conv3d if self.dims == 3 else torch.nn.functional.conv2d
 
-    def forward(self, x: torch.Tensor, with_bias: bool = True) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, with_bias: bool = True, raw: bool = False) -> torch.Tensor:
+        """fp32 out, unless `raw` (no bias, the product in `dtype`: its consumer converts)."""
         x = x.to(self.dtype)
         if self.channels_last:
             x = _to_channels_last(x)
         if self.dtype == torch.float32:
-            b = self.bias if with_bias else None
-            return self._fn(x, self.weight, b, self.stride, self.padding, self.dilation, self.groups)
+            b = self.bias if with_bias and not raw else None
+            return self._fn(
+                x, self.weight, b, self.stride, self.padding, self.dilation, self.groups
+            )
         y = self._fn(x, self.weight, None, self.stride, self.padding, self.dilation, self.groups)
+        if raw:
+            return y
         y = y.float()
         if with_bias and self.bias is not None:
             y = y + self.bias.view((1, -1) + (1,) * self.dims)
@@ -158,11 +163,19 @@ class FusedConv4dBN(nn.Module):
     """Conv4d (per-tap biases) -> eval BN -> optional ReLU: the BN scale is in every tap's kernel
     and bias; the BN shift and the biases of the taps that exist for an output frame are added
     once per output frame (border frames sum fewer taps). `fold` / `combine` split it like
-    Conv4d's, and `fold` (the product) carries no bias, so its output can be cached in bf16."""
+    Conv4d's; `fold` gives the bare product (no bias, in the conv's dtype: cached in bf16) and
+    `combine` accumulates in fp32."""
 
-    def __init__(self, m: Conv4dBN, dtype: torch.dtype, channels_last: bool) -> None:
+    def __init__(
+        self,
+        m: Conv4dBN,
+        dtype: torch.dtype,
+        channels_last: bool,
+        out_channels_last: bool | None = None,
+    ) -> None:
         super().__init__()
         conv, bn = m[0], m[1]
+        self.out_channels_last = channels_last if out_channels_last is None else out_channels_last
         self.relu = len(m) > 2
         scale, shift = _bn_affine(bn)
         self.kt, self.cout = len(conv.taps), conv.cout
@@ -172,40 +185,68 @@ class FusedConv4dBN(nn.Module):
         self.conv = LowpConv(conv.taps[0], w.float(), None, dtype, channels_last)
         self.register_buffer("tap_bias", b.float())
         self.register_buffer("shift", shift.float())
+        self._const: dict[int, torch.Tensor] = {}
 
     def fold(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, C, D, H, W) -> (B, T, kt, cout, D', H', W'): every tap on every frame."""
         b, t = x.shape[:2]
-        y = self.conv(x.flatten(0, 1), with_bias=False)
+        y = self.conv(x.flatten(0, 1), raw=True)
         return y.view(b, t, self.kt, self.cout, *y.shape[2:])
 
-    def _constant(self, taps: list[int]) -> torch.Tensor:
-        c = self.shift + self.tap_bias[taps].sum(0) if taps else self.shift
-        return c.view(-1, 1, 1, 1)
+    def _constants(self, t: int) -> torch.Tensor:
+        """(t, cout, 1, 1, 1): BN shift plus the biases of the taps that exist for each frame."""
+        c = self._const.get(t)
+        if c is None:
+            p = self.kt // 2
+            rows = []
+            for o in range(t):
+                taps = [i for i in range(self.kt) if 0 <= o + i - p < t]
+                rows.append(self.shift + self.tap_bias[taps].sum(0) if taps else self.shift)
+            c = self._const[t] = torch.stack(rows).view(t, -1, 1, 1, 1)
+        return c
 
     def combine(self, y: torch.Tensor) -> torch.Tensor:
-        """Shift-add of the taps (zero frames outside the window) plus constants, ReLU; fp32."""
+        """Shift-add of the taps (zero frames outside the window) plus constants, ReLU; fp32.
+        Output frame o sums tap i of input frame o + i - kt//2 over the frames that exist."""
         kt, t = y.shape[2], y.shape[1]
         p = kt // 2
-        frames = []
-        for o in range(0, t, self.stride_t):  # one output frame: the taps whose input exists
-            taps = [i for i in range(kt) if 0 <= o + i - p < t]
-            acc = self._constant(taps)
-            for i in taps:
-                acc = acc + y[:, o + i - p, i]
-            frames.append(acc)
-        out = torch.stack(frames, dim=1)
+        if self.out_channels_last:
+            # channels innermost, like the conv's output and the next conv's input: the adds run
+            # over contiguous channel runs, pools take their channels-last kernels, no reorders
+            b, sp = y.shape[0], y.shape[4:]
+            out = torch.empty((b, t, *sp, self.cout), dtype=torch.float32, device=y.device)
+            out = out.permute(0, 1, 5, 2, 3, 4)
+            out.copy_(y[:, :, p])
+            out += self._constants(t)
+        else:
+            out = y[:, :, p].float() + self._constants(t)
+        for i in range(kt):
+            s = i - p  # input frame = output frame + s
+            if i == p or abs(s) >= t:
+                continue
+            if s > 0:
+                out[:, : t - s] += y[:, s:, i]
+            else:
+                out[:, -s:] += y[:, : t + s, i]
+        if self.stride_t > 1:
+            out = out[:, :: self.stride_t]
         return torch.relu_(out) if self.relu else out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.combine(self.fold(x))
 
 
-def _fuse_recurrent(layer: RecurrentLayer, dtype: torch.dtype, channels_last: bool) -> None:
+def _fuse_recurrent(
+    layer: RecurrentLayer,
+    dtype: torch.dtype,
+    channels_last: bool,
+    x_dtype: torch.dtype,
+    x_channels_last: bool,
+) -> None:
     """Fold the input BN into the input projection, low-precision convs, zero-state first step."""
     if layer.dims:  # convolutional cell; the fully connected ones stay fp32 nn.Linear (tiny)
-        layer.x_proj = LowpConv(layer.x_proj, *_folded(layer.x_proj, layer.x_bn), dtype,
-                                channels_last)  # fmt: skip
+        layer.x_proj = LowpConv(layer.x_proj, *_folded(layer.x_proj, layer.x_bn), x_dtype,
+                                x_channels_last)  # fmt: skip
         layer.h_gates = LowpConv(layer.h_gates, *_folded(layer.h_gates, None), dtype,
                                  channels_last)  # fmt: skip
         if layer.kind == "gru":
@@ -259,24 +300,37 @@ def _recur_zero_start(self: RecurrentLayer, xp: torch.Tensor) -> torch.Tensor:
 
 
 def inference_copy(
-    model: nn.Module, dtype: torch.dtype = torch.float32, channels_last: bool = False
+    model: nn.Module,
+    dtype: torch.dtype = torch.float32,
+    channels_last: bool = False,
+    first_fp32: bool = True,
 ) -> nn.Module:
     """An eval-only copy of `model`: every BN folded into the layer before it, convolutions
-    multiplying in `dtype` (see LowpConv). Raises if a batch norm is left unfolded or a
-    (a model this code does not know)."""
+    multiplying in `dtype` (see LowpConv). With `first_fp32` the first layer (one input channel:
+    oneDNN's bf16 and channels-last kernels are slower there than plain fp32, measured; it runs
+    once per frame) stays fp32 in the default layout. Raises if a batch norm is left unfolded (a
+    model this code does not know)."""
     fused = copy.deepcopy(model).eval()
     for p in fused.parameters():
         p.requires_grad_(False)
+    first = [first_fp32]
+
+    def kind() -> tuple[torch.dtype, bool]:
+        if first[0]:
+            first[0] = False
+            return torch.float32, False
+        return dtype, channels_last
+
     for parent in list(fused.modules()):
         for name, child in list(parent.named_children()):
             if isinstance(child, Conv4dBN):
-                setattr(parent, name, FusedConv4dBN(child, dtype, channels_last))
+                setattr(parent, name, FusedConv4dBN(child, *kind()))
             elif isinstance(child, SlimConvBN):
-                setattr(parent, name, FusedConvBN(child, dtype, channels_last))
+                setattr(parent, name, FusedConvBN(child, *kind()))
             elif isinstance(child, RecurrentLayer):
-                _fuse_recurrent(child, dtype, channels_last)
+                _fuse_recurrent(child, dtype, channels_last, *kind())
             elif isinstance(child, nn.Conv2d | nn.Conv3d):  # a conv without BN after it
-                setattr(parent, name, LowpConv(child, *_folded(child, None), dtype, channels_last))
+                setattr(parent, name, LowpConv(child, *_folded(child, None), *kind()))
     bad = [n for n, m in fused.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     if bad:
         raise ValueError(f"inference_copy: batch norms left unfolded: {', '.join(bad)}")
@@ -316,6 +370,12 @@ class _Ring:
         k = self.count % self.n
         return self.buf[k : k + self.n]
 
+    def item(self, j: int) -> torch.Tensor:
+        """Item number j (0 = first pushed since reset); one of the newest n."""
+        if not self.count - self.n <= j < self.count:
+            raise IndexError(f"item {j}: the ring holds items {self.count - self.n}..{self.count - 1}")
+        return self.buf[j % self.n]
+
     def newest(self) -> torch.Tensor:
         return self.buf[(self.count - 1) % self.n]
 
@@ -352,7 +412,12 @@ class StreamingEstimator:
         fuse: bool = True,
         compile: bool = False,
         model_name: str | None = None,
+        threads: int | None = None,
     ) -> None:
+        if threads is not None:  # process-wide: torch has one intra-op pool
+            if threads < 1:
+                raise ValueError(f"threads = {threads}: must be >= 1")
+            torch.set_num_threads(int(threads))
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.model_name = model_name or getattr(model, "name", type(model).__name__)
@@ -398,6 +463,8 @@ class StreamingEstimator:
         self.last_t_ns: int | None = None
         self.preprocess_ns = 0
         self.encode_ns = 0
+        self.encoded_last = 0
+        self._encoded = 0  # frames (counted as _frames.count) whose per-frame layers ran
         self.compute_ns = 0
 
     # -- construction
@@ -474,6 +541,7 @@ class StreamingEstimator:
         """Forget the window (a new experiment starts)."""
         self._frames.reset()
         self._codes.reset()
+        self._encoded = 0
         self.last_frame_index = None
 
     def ready(self) -> bool:
@@ -482,8 +550,15 @@ class StreamingEstimator:
     def preprocess(self, data: np.ndarray) -> torch.Tensor:
         """One raw volume (H, W, n_depth) -> the model's frame (float32, on the device)."""
         if self.base == "volume":
+            if self.device.type == "cpu":  # the datasets' own numpy operator, bit for bit
+                v = pp.normalize_minmax(pp.downsample_depth(np.asarray(data), depth=self.depth))
+                return torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
             x = torch.from_numpy(np.asarray(data, dtype=np.float32)).to(self.device)
-            return pp.normalize_minmax(pp.downsample_depth(x, depth=self.depth))
+            y = pp.downsample_depth(x, depth=self.depth)
+            if np.issubdtype(np.asarray(data).dtype, np.integer):  # as the numpy operator does:
+                info = np.iinfo(np.asarray(data).dtype)  # cubic overshoot clipped to the range
+                y = y.clamp_(info.min, info.max)
+            return pp.normalize_minmax(y)
         dmap = pp.depth_map(np.asarray(data))
         if self.base == "pseudo":
             dmap = pp.pseudo_volume(dmap, depth=self.depth)
@@ -491,6 +566,9 @@ class StreamingEstimator:
 
     @torch.inference_mode()
     def push(self, data: np.ndarray, frame_index: int = -1, t_ns: int = 0) -> None:
+        """Preprocess one raw volume into the window (cheap). Its per-frame layers run at the
+        next estimate, batched with any other frames pushed since (frames that leave the window
+        before an estimate are never encoded)."""
         frame_index = int(frame_index)
         if frame_index >= 0 and self.last_frame_index is not None:
             if frame_index <= self.last_frame_index:
@@ -499,28 +577,37 @@ class StreamingEstimator:
             elif frame_index > self.last_frame_index + 1:
                 self.gaps += frame_index - self.last_frame_index - 1
         t0 = time.monotonic_ns()
-        frame = self.preprocess(data)
-        t1 = time.monotonic_ns()
-        self._frames.push(frame)
-        code = self._encode(frame)
-        if code is not None:
-            self._codes.push(code)
-        self.encode_ns = time.monotonic_ns() - t1
-        self.preprocess_ns = t1 - t0
+        self._frames.push(self.preprocess(data))
+        self.preprocess_ns = time.monotonic_ns() - t0
         self.pushed += 1
         self.last_frame_index = frame_index if frame_index >= 0 else None
         self.last_t_ns = int(t_ns)
 
-    def _encode(self, frame: torch.Tensor) -> torch.Tensor | None:
-        """The cached per-frame part of one preprocessed frame (None when nothing is cached)."""
+    def _encode_pending(self) -> int:
+        """Encode the window's frames not encoded yet (one batched call); how many."""
+        if self.mode not in ("stem-taps", "frames"):
+            return 0
+        n = self._frames.count
+        first = max(self._encoded, n - self.history)
+        if first >= n:
+            return 0
+        frames = torch.stack([self._frames.item(j) for j in range(first, n)])
+        codes = self._encode(frames)
+        for code in codes:
+            self._codes.push(code)
+        self._encoded = n
+        return n - first
+
+    def _encode(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """The cached per-frame part of preprocessed frames (k, ...) -> (k, ...) codes."""
         if self.mode not in ("stem-taps", "frames"):
             return None
-        x = frame[None, None]
+        x = frames[None]
         with self._precision():
             if self.mode == "stem-taps":
                 fold = self.net.stem.fold if self.fuse else self.net.stem[0].fold
-                return fold(x.unsqueeze(2))[0, 0]
-            return self.net.encode_frames(x)[0, 0]
+                return fold(x.unsqueeze(2))[0]
+            return self.net.encode_frames(x)[0]
 
     def _precision(self):
         return torch.autocast(self.device.type, torch.bfloat16, enabled=self._autocast)
@@ -529,6 +616,12 @@ class StreamingEstimator:
     def estimate(self) -> float:
         """The force (N) the model gives for the newest window."""
         t0 = time.monotonic_ns()
+        if not self.ready():
+            raise RuntimeError(
+                f"estimate: the window holds {self._frames.count} of {self.history} frames"
+            )
+        self.encoded_last = self._encode_pending()
+        self.encode_ns = time.monotonic_ns() - t0
         with self._precision():
             if self.mode in ("stem-taps", "frames"):
                 y = self._rest(self._codes.window()[None])
@@ -568,21 +661,27 @@ class StreamingEstimator:
 
 
 def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -> dict:
-    """FLOPs (2 per multiply-add, torch's FlopCounterMode) of one `estimate()`, of the per-frame
-    work of one `push()` (preprocessing included when a raw volume is given) and of the plain
-    forward of the whole window, on the estimator's current window; nothing is changed."""
+    """FLOPs (2 per multiply-add, torch's FlopCounterMode) of one estimate on an encoded window,
+    of the per-frame work of one new frame (`push` plus its encoding at the next estimate;
+    preprocessing included when a raw volume is given) and of the plain forward of the whole
+    window, on the estimator's current window."""
     from torch.utils.flop_counter import FlopCounterMode
 
     if not est.ready():
         raise RuntimeError("flops_per_estimate: push a full window first")
     with torch.inference_mode():
+        est._encode_pending()  # the window's frames encoded: what follows is one estimate's own
         with FlopCounterMode(display=False) as fc:
             est.estimate()
         estimate = float(fc.get_total_flops())
         with FlopCounterMode(display=False) as fc:
             frame = est.preprocess(raw) if raw is not None else est._frames.newest()
-            est._encode(frame)
+            est._encode(frame[None])
         push = float(fc.get_total_flops())
+        if raw is not None and est.base == "volume" and est.device.type == "cpu":
+            # the depth operator ran in numpy, out of FlopCounterMode's sight: one product
+            raw = np.asarray(raw)
+            push += 2.0 * raw.size * est.depth
         x = est._frames.newest() if est.single else est._frames.window()
         with FlopCounterMode(display=False) as fc:
             est.model(x[None].float())

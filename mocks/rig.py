@@ -56,7 +56,7 @@ def config_overrides(endpoints: Mapping[str, Any]) -> dict:
     return out
 
 
-def _committed(world: Any):
+def _causal(world: Any):
     """Causal providers: they read the world's committed history only, never ahead of now.
 
     Two things break the world's history otherwise. A device mock that asks for a tick time
@@ -154,7 +154,7 @@ class MockRig:
             hx = self.hexapod.start()
             self.world = World(cfg, self.hexapod.pose_at, self.truth, seed=self.seed)
             self.world.start()
-            wrench, surface = _committed(self.world)
+            wrench, surface = _causal(self.world)
             ft = cfg["ftsensor"]
             can_kw = {}
             if self.can is not None:

@@ -56,6 +56,7 @@ class StopLatch:
         self._on_clear = on_clear
         self._lock = threading.Lock()
         self._event = threading.Event()
+        self._settled = threading.Event()  # the latching trip() has stopped and recorded
         self._trip: Trip | None = None
         self.history: list[Trip] = []
         self.stop_error: Exception | None = None
@@ -82,6 +83,7 @@ class StopLatch:
                 self._on_trip(trip)
             except Exception as e:  # recording must never undo the stop
                 self.callback_errors.append(e)
+        self._settled.set()
         return True
 
     def is_set(self) -> bool:
@@ -89,6 +91,10 @@ class StopLatch:
 
     def wait(self, timeout: float | None = None) -> bool:
         return self._event.wait(timeout)
+
+    def wait_settled(self, timeout: float | None = None) -> bool:
+        """Wait until the latching trip has sent the stop and recorded it (any thread)."""
+        return self._settled.wait(timeout)
 
     @property
     def tripped(self) -> Trip | None:
@@ -112,6 +118,7 @@ class StopLatch:
         with self._lock:
             trip, self._trip = self._trip, None
             self._event.clear()
+            self._settled.clear()
         if trip is not None and self._on_clear is not None:
             self._on_clear(operator, trip)
         return trip
@@ -148,6 +155,7 @@ class ForceLimitMonitor:
         self.armed = True
         self.peak_n = 0.0
         self.samples = 0
+        self.processed = 0  # samples fully handled, downstream included
         self.over_limit = 0
         self.errors = 0
         self.last_error: Exception | None = None
@@ -184,6 +192,16 @@ class ForceLimitMonitor:
             except Exception as e:
                 self.errors += 1
                 self.last_error = e
+        self.processed += 1
+
+    def wait_processed(self, count: int, timeout: float) -> bool:
+        """Wait until `count` samples have been fully handled (e.g. the one that tripped)."""
+        deadline = time.monotonic() + timeout
+        while self.processed < count:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
 
 
 # --- stale streams ----------------------------------------------------------------------------

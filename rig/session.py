@@ -189,6 +189,7 @@ class Session:
         clear_stops_as: str | None = None,
         on_experiment_start: Callable[[Session, ExperimentPlan], Any] | None = None,
         software_version: str | None = None,
+        listen_bus: bool = False,
     ):
         self.cfg = cfg
         self.plans = plans
@@ -199,6 +200,7 @@ class Session:
         self.publisher = publisher
         self.clear_stops_as = clear_stops_as
         self.on_experiment_start = on_experiment_start
+        self.listen_bus = listen_bus
         if software_version is None:
             import rig
 
@@ -227,6 +229,8 @@ class Session:
         self._lock = threading.Lock()
         self._closing = threading.Event()
         self._drainer: threading.Thread | None = None
+        self._bus_thread: threading.Thread | None = None
+        self.estimates: safety.EstimateMonitor | None = None
         self.contact_pose: np.ndarray | None = None
         self._surface_found = False
         self.reference_tip: np.ndarray | None = None
@@ -304,8 +308,8 @@ class Session:
         rec = self.recorder
         detail = f"latch cleared by {operator} (was {trip.cause})"
         if rec is not None:
-            rec.put_event(time.monotonic_ns(), "operator", detail)
-        self._publish_event("operator", detail)
+            rec.put_event(time.monotonic_ns(), "clear", detail)
+        self._publish_event("clear", detail)
 
     def _publish_event(self, kind: str, detail: str, t_ns: int | None = None) -> None:
         pub = self.publisher
@@ -367,9 +371,52 @@ class Session:
         self.grabber.start()
         self._drainer = threading.Thread(target=self._drain_queues, name="drain", daemon=True)
         self._drainer.start()
+        self.estimates = safety.EstimateMonitor(
+            self.latch,
+            s["estimate_limit_n"],
+            s["predict_limit_n"],
+            enabled=s["estimate_stop"],
+            watchdog=self.watchdog if s["estimate_stop"] else None,
+            period_s=1 / cfg["oct"]["rate_hz"],
+            stale_periods=s["estimate_stale_periods"],
+        )
+        if self.listen_bus:
+            self._start_bus_listener()
+        self._publish_event(
+            "limits",
+            json.dumps({k: s[k] for k in ("force_limit_n", "estimate_limit_n", "predict_limit_n")}),
+        )
         self._wait_streams(5.0)
         self.watchdog.arm()
         self.watchdog.start()
+
+    def _start_bus_listener(self) -> None:
+        """Operator stops (`event` kind "stop") and estimates from the estimator's endpoint."""
+        from rig import bus
+
+        try:
+            sub = bus.Subscriber(self.cfg["bus"]["estimate_endpoint"], ["event", "estimate"])
+        except bus.BusError as e:
+            self.say(f"bus: not listening for operator stops and estimates ({e})")
+            return
+        own = getattr(self.publisher, "src", None)
+
+        def loop() -> None:
+            try:
+                while not self._closing.is_set():
+                    msg = sub.recv(100)
+                    if msg is None:
+                        continue
+                    h = msg.header
+                    if msg.topic == "estimate":
+                        self.estimates.on_estimate(h)
+                    elif h.get("kind") == "stop" and h.get("src") != own:
+                        self.latch.trip(safety.OPERATOR, f"bus event: {h.get('detail', '')}")
+            finally:
+                sub.close()
+
+        self._bus_thread = threading.Thread(target=loop, name="bus-listener", daemon=True)
+        self._bus_thread.start()
 
     def _drain_queues(self) -> None:
         """Everything is taken by the listeners; keep the drivers' own queues from overflowing."""
@@ -532,7 +579,11 @@ class Session:
             self._surface_found = True
         traj = self._trajectory(plan, contact)
         path = self.out_dir / f"exp-{plan.index:03d}.h5"
-        meta = {"plan": plan.to_dict(), "contact_pose": contact.tolist(), **json.loads(traj.to_json())}
+        meta = {
+            "plan": plan.to_dict(),
+            "contact_pose": contact.tolist(),
+            **json.loads(traj.to_json()),
+        }
         r = cfg["recorder"]
         writer = ExperimentWriter(
             path,
@@ -596,9 +647,18 @@ class Session:
         elif self.latch.is_set():
             with contextlib.suppress(Exception):
                 self.hexapod._hx.stop_now()  # a MOV may have raced the trip: stop once more
+            self._settle()
             status = self._stopped_status()
         self._finish(result, status)
         return result
+
+    def _settle(self) -> None:
+        """Let the trip's own records reach the file before it closes: the stop event, and
+        the wrench record that tripped (both come from the receive thread)."""
+        self.latch.wait_settled(2.0)
+        trip = self.latch.tripped
+        if self.monitor is not None and trip is not None and trip.cause == safety.FORCE_LIMIT:
+            self.monitor.wait_processed(self.monitor.samples + 1, 0.5)
 
     def _device_failure(self, error: BaseException) -> str:
         from drivers.hexapod.client import GcsError, HexapodConnectionLost
@@ -749,8 +809,9 @@ class Session:
 
     def close(self) -> None:
         self._closing.set()
-        if self._drainer is not None:
-            self._drainer.join(2.0)
+        for t in (self._drainer, self._bus_thread):
+            if t is not None:
+                t.join(2.0)
         if self.watchdog is not None:
             self.watchdog.close()
         for dev in (self.grabber, self.sensor):
@@ -809,8 +870,12 @@ class MockChild:
         self.ready: dict | None = None
 
     def start(self, timeout_s: float = 30.0) -> dict:
+        import tempfile
+
+        # stderr goes to a file: a pipe nobody reads would block the child once it filled up
+        self._err = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(
-            self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+            self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err
         )
         deadline = time.monotonic() + timeout_s
         buf = b""
@@ -835,12 +900,15 @@ class MockChild:
         return self.ready
 
     def _stderr(self) -> str:
-        if self.proc is None or self.proc.stderr is None:
+        err = getattr(self, "_err", None)
+        if self.proc is None or err is None:
             return ""
+        if self.proc.poll() is None:
+            return "(no ready line in time)"
         with contextlib.suppress(Exception):
-            if self.proc.poll() is not None:
-                return self.proc.stderr.read().decode(errors="replace").strip()[-2000:]
-        return "(no ready line in time)"
+            err.seek(0)
+            return err.read().decode(errors="replace").strip()[-2000:]
+        return ""
 
     def close(self, timeout_s: float = 10.0) -> int | None:
         p, self.proc = self.proc, None
@@ -853,10 +921,10 @@ class MockChild:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-        for s in (p.stdin, p.stdout, p.stderr):
-            if s is not None:
+        for f in (p.stdin, p.stdout, getattr(self, "_err", None)):
+            if f is not None:
                 with contextlib.suppress(Exception):
-                    s.close()
+                    f.close()
         return p.returncode
 
 
@@ -899,8 +967,10 @@ def summary_table(results: Sequence[ExperimentResult], limit_n: float):
     for col in ("exp", "file", "volumes", "wrench", "drops", "gaps", "peak N", "status"):
         t.add_column(col, justify="right" if col not in ("file", "status") else "left")
     for r in results:
-        style = "red" if r.status.startswith("aborted") else (
-            "yellow" if r.status.startswith("stopped") else None
+        style = (
+            "red"
+            if r.status.startswith("aborted")
+            else ("yellow" if r.status.startswith("stopped") else None)
         )
         t.add_row(
             f"{r.index:03d}",
@@ -974,7 +1044,7 @@ def run_session(opts: SessionOptions) -> int:
 
     from rig.config import ConfigError
 
-    console = Console(stderr=False, highlight=False)
+    console = Console(stderr=False, highlight=False, soft_wrap=True)
     try:
         cfg = load_config(opts)
         plans = make_plans(cfg, opts)
@@ -1012,13 +1082,33 @@ def run_session(opts: SessionOptions) -> int:
             console.print(f"bus: publishing volume, wrench, pose, event on {publisher.endpoint}")
         except bus.BusError as e:
             console.print(f"bus: not publishing ({e})", markup=False)
-        if opts.display:
+        if opts.display and publisher is not None:
             from rig.display import DisplayServer
 
-            display = DisplayServer.from_config(cfg) if hasattr(DisplayServer, "from_config") else (
-                DisplayServer(cfg)
+            d, sf = cfg["display"], cfg["safety"]
+            display = DisplayServer(
+                bus=publisher.endpoint,
+                estimates=cfg["bus"]["estimate_endpoint"],
+                host=d["host"],
+                port=d["port"],
+                force_limit=sf["force_limit_n"],
+                estimate_limit=sf["estimate_limit_n"],
+                predict_limit=sf["predict_limit_n"],
+                window_s=d["window_s"],
+                oct_rate_hz=cfg["oct"]["rate_hz"],
             )
-            console.print(f"display: {display.start()}")
+            try:
+                console.print(f"display: {display.start()}")
+            except Exception as e:  # a viewer must never keep the session from running
+                console.print(f"display: not started ({e})", markup=False)
+                display = None
+        clear_as = opts.clear_stops_as
+        if opts.mock and clear_as is None and not sys.stdin.isatty():
+            clear_as = "mock operator"
+            console.print(
+                "mock rig: a simulated operator clears each stop, so every experiment runs "
+                "(on a real rig the latch waits for you)"
+            )
         session = Session(
             cfg,
             plans,
@@ -1027,7 +1117,8 @@ def run_session(opts: SessionOptions) -> int:
             console=console,
             quiet=opts.quiet,
             publisher=publisher,
-            clear_stops_as=opts.clear_stops_as,
+            clear_stops_as=clear_as,
+            listen_bus=True,
         )
         limit = cfg["safety"]["force_limit_n"]
 

@@ -13,6 +13,8 @@ from rig.session import Session, SessionOptions, make_plans
 
 # the approach starts 0.3 mm above the surface at 1 mm/s: contact in well under a second
 FAST = {"session": {"approach_height_mm": 0.3, "approach_speed": 1.0}}
+# for tests of something else than the force limit: a limit the phantom never reaches
+NO_LIMIT = {"safety": {"force_limit_n": 8.0}}
 
 
 def merged(*parts: dict) -> dict:
@@ -26,6 +28,7 @@ def merged(*parts: dict) -> dict:
 def run_session(
     rig, out: Path, *, duration_s: float, seed: int = 7, overrides: dict | None = None,
     experiments: int = 1, trajectory: str = "sine", on_start=None, clear_stops_as=None,
+    **session_kw,
 ) -> Session:  # fmt: skip
     cfg = rig.config()
     if overrides:
@@ -42,6 +45,7 @@ def run_session(
         quiet=True,
         on_experiment_start=on_start,
         clear_stops_as=clear_stops_as,
+        **session_kw,
     )
     s.run()
     return s

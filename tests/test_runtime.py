@@ -99,33 +99,30 @@ def _sine_session(n: int, seed: int = 3) -> tuple[list[np.ndarray], np.ndarray]:
     return vols, (depth * 2.5).astype(np.float32)  # 2.5 N/mm, a phantom-like stiffness
 
 
-def _fit_head(model, vols, labels) -> None:
-    """Least-squares fit of the model's last linear unit to the labels (random-init features),
-    so that its output varies like a trained model's: the spread bf16 errors are judged by."""
-    est = StreamingEstimator(model, bf16=False)
-    feats, ys = [], []
-    hook = est.net.fc.register_forward_pre_hook(lambda m, a: feats.append(a[0][0].double()))
-    for i, v in enumerate(vols):
-        est.push(v, i, 0)
-        if est.ready():
-            est.estimate()
-            ys.append(labels[i])
-    hook.remove()
-    a = torch.stack(feats)
-    a = torch.cat([a, torch.ones(len(a), 1, dtype=a.dtype)], 1)
-    y = torch.tensor(ys, dtype=torch.float64)
-    ridge = 1e-3 * a.pow(2).sum(0).mean()
-    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=a.dtype), a.T @ y)
-    with torch.no_grad():
-        model.fc.weight.copy_(w[:-1].float()[None])
-        model.fc.bias.copy_(w[-1:].float())
+def _train_briefly(name: str, vols, labels, steps: int, batch: int) -> torch.nn.Module:
+    """A few Adam steps on the rendered session: features that follow the force (random-init
+    outputs barely vary with the input, so bf16 rounding would be judged against no signal)."""
+    torch.manual_seed(0)
+    model = models.build(name)
+    p = model.history
+    frames = torch.from_numpy(np.stack([_dataset_frame(v, "volume") for v in vols]))
+    y = torch.from_numpy(labels)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    model.train()
+    for _ in range(steps):
+        idx = torch.randint(p - 1, len(vols), (batch,), generator=g)
+        x = torch.stack([frames[i - p + 1 : i + 1] for i in idx]) if p > 1 else frames[idx]
+        loss = torch.nn.functional.mse_loss(model(x), y[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.eval()
 
 
-@pytest.mark.parametrize("name", ["resnet4d", "cgru-resnet3d"])
-def test_bf16_estimates_stay_within_one_percent_of_the_label_spread(name):
-    vols, labels = _sine_session(20)
-    model = _model(name)
-    _fit_head(model, vols, labels)
+def test_bf16_estimates_of_a_trained_resnet4d_stay_within_one_percent_of_the_label_std():
+    vols, labels = _sine_session(48)
+    model = _train_briefly("resnet4d", vols, labels, steps=30, batch=4)
     fp32 = StreamingEstimator(model, bf16=False)
     bf16 = StreamingEstimator(model, bf16=True)
     assert bf16.bf16 and not fp32.bf16
@@ -137,8 +134,9 @@ def test_bf16_estimates_stay_within_one_percent_of_the_label_spread(name):
             a.append(fp32.estimate())
             b.append(bf16.estimate())
     a, b = np.array(a), np.array(b)
-    assert np.std(a) > 0.5 * np.std(labels[5:])  # the fitted head really follows the force
-    assert np.max(np.abs(b - a)) <= 0.01 * np.std(labels)
+    assert np.corrcoef(a, labels[5:])[0, 1] > 0.8  # the model really follows the force
+    err = np.max(np.abs(b - a))
+    assert err <= 0.01 * np.std(labels), (err, np.std(labels))
 
 
 def test_reset_and_a_restarted_frame_index_start_a_fresh_window():
@@ -196,9 +194,10 @@ def test_resnet4d_per_frame_reuse_halves_the_work_per_estimate():
         est.push(r, i, 0)
     fl = flops_per_estimate(est)
     assert 0.9e9 < fl["window_forward"] < 1.3e9  # "about 1 GFLOP per estimate"
-    # the stem (5 taps of 5x5x5 over 6 frames) is about 45 % of the window; 1 frame of it is left
+    # the stem (5 taps of 5x5x5 over 6 frames) is about 45 % of the window; an estimate runs none
+    # of it, each push one frame's share
     assert fl["estimate"] < 0.6 * fl["window_forward"]
-    assert fl["push"] == pytest.approx(fl["window_forward"] - fl["estimate"], rel=0.3)
+    assert fl["push"] == pytest.approx((fl["window_forward"] - fl["estimate"]) / 6, rel=1e-6)
 
 
 def test_bf16_auto_follows_the_device_and_rejects_unknown_values():

@@ -15,7 +15,7 @@ from recorder import open_experiment
 from recorder.transform import ForceChain, GravityCompensation, ToolTransform
 from rig import safety
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Watchdog
-from tests._session_helpers import FAST, later, merged, run_session
+from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session
 
 pytest_plugins = ["mocks.pytest_plugin"]
 
@@ -276,7 +276,7 @@ def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock
 
 def test_stale_wrench_stream_on_the_mock_rig_trips_the_watchdog(mock_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "w", duration_s=6.0, overrides=FAST,
+        mock_rig, tmp_path / "w", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
         on_start=lambda sess, plan: later(1.0, lambda: mock_rig.netft.set_faults(stall_ms=400)),
     )  # fmt: skip
     r = s.results[0]
@@ -286,3 +286,34 @@ def test_stale_wrench_stream_on_the_mock_rig_trips_the_watchdog(mock_rig, tmp_pa
         assert e.status == r.status
         assert any(k == "stop" and "stale wrench stream" in d for _, k, d in e.events)
     mock_rig.truth.flush()
+
+
+def test_wait_settled_returns_once_the_trip_is_stopped_and_recorded():
+    recorded = threading.Event()
+    latch = StopLatch(lambda: time.sleep(0.05), lambda trip: recorded.set())
+    assert not latch.wait_settled(0.0)
+    t = threading.Thread(target=latch.trip, args=("force limit", "x"))
+    t.start()
+    assert latch.wait(1.0)  # set at once, before the (slow) stop has returned
+    assert latch.wait_settled(1.0) and recorded.is_set()
+    t.join()
+    latch.clear("op")
+    assert not latch.wait_settled(0.0)
+
+
+def test_a_stop_event_on_the_bus_is_an_operator_stop(mock_rig, tmp_path):
+    from rig import bus
+
+    with bus.Publisher("tcp://127.0.0.1:0") as panel:
+        s = run_session(
+            mock_rig, tmp_path / "o", duration_s=6.0,
+            overrides=merged(FAST, NO_LIMIT, {"bus": {"estimate_endpoint": panel.endpoint}}),
+            on_start=lambda sess, plan: later(
+                1.0, lambda: panel.publish("event", bus.event_header("stop", "panel button"))
+            ),
+            listen_bus=True,
+        )  # fmt: skip
+    r = s.results[0]
+    assert r.status == "stopped: operator" and "panel button" in r.trip.detail
+    with open_experiment(r.path) as e:
+        assert any(k == "stop" and "operator" in d for _, k, d in e.events)

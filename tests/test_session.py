@@ -1,17 +1,15 @@
 """Acquisition sessions on the mock rig, measured against the mock's truth file.
 
 One recorded 10 s session (module fixture) serves the count, synchronisation, label and tip-frame
-assertions; the fault cases (hexapod disconnect, kill -9, a malformed config) run their own.
+assertions; `rig session --mock` and a spline session on the bus run their own. Faults are in
+test_session_faults.py.
 """
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +21,14 @@ from mocks.rig import start_mock_rig
 from mocks.truth import open_truth
 from recorder import open_experiment
 from recorder.transform import TipTransform
-from rig.session import SessionOptions
-from rig.session import run_session as run_session_cli
-from tests._session_helpers import FAST, interp_rows, later, run_session, write_config
+from rig.session import Session, SessionOptions, make_plans
+from tests._session_helpers import (
+    FAST,
+    NO_LIMIT,
+    interp_rows,
+    merged,
+    run_session,
+)
 
 pytest_plugins = ["mocks.pytest_plugin"]
 
@@ -38,8 +41,7 @@ def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("session")
     rig = start_mock_rig(tmp, overrides=FAST)
     try:
-        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7,
-                        overrides={"safety": {"force_limit_n": 8.0}})  # fmt: skip
+        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7, overrides=NO_LIMIT)
         truth_path = rig.truth_path
         tool = rig.cfg["tool"]
     finally:
@@ -137,77 +139,6 @@ def test_commanded_and_measured_motion_agree_along_the_needle(recorded):
     assert np.ptp(pose[:, 2]) > 0.9  # it really moved 1-3 mm deep along the needle
 
 
-def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
-    s = run_session(
-        mock_rig, tmp_path / "d", duration_s=6.0, overrides=FAST,
-        on_start=lambda sess, plan: later(1.0, mock_rig.hexapod.drop_clients),
-    )  # fmt: skip
-    r = s.results[0]
-    assert r.status.startswith("aborted: hexapod connection lost"), r.status
-    assert s.failure and "hexapod" in s.failure
-    with open_experiment(r.path) as e:
-        assert e.status == r.status
-        assert e.n_volumes > 40  # what was recorded before the loss is kept
-        assert any(k == "stop" and "hexapod error" in d for _, k, d in e.events)
-    assert not any(t.name == "executor" and t.is_alive() for t in threading.enumerate())
-
-
-def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
-    cfg = write_config(
-        tmp_path / "rig.toml", mock_rig.endpoints, {"session": {"depth_max_mm": -1.0}}
-    )
-    code = run_session_cli(SessionOptions(config_path=cfg, out=tmp_path / "out", quiet=True))
-    assert code == 2
-    time.sleep(0.2)
-    assert mock_rig.hexapod is not None and mock_rig.hexapod.command_log == []
-    assert not (tmp_path / "out").exists()
-
-
-def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints)
-    out = tmp_path / "runs"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
-           "--out", str(out), "--session-id", "k", "--quiet", "--seed", "3"]  # fmt: skip
-    log = tmp_path / "session.log"
-    with open(log, "w") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-    path = out / "k" / "exp-000.h5"
-    try:
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline:  # until about 3 s of volumes are on disk
-            if path.exists():
-                try:
-                    with open_experiment(path) as e:
-                        if e.n_volumes > 180:
-                            break
-                except (OSError, ValueError, KeyError):
-                    pass
-            assert proc.poll() is None, log.read_text()
-            time.sleep(0.1)
-        else:
-            pytest.fail("the session wrote no volumes in time")
-        time.sleep(0.37)
-        proc.send_signal(signal.SIGKILL)
-        t_kill = time.monotonic_ns()
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    mock_rig.truth.flush()
-    truth = open_truth(mock_rig.truth_path)
-    with open_experiment(path) as e:
-        assert e.status == "recording"  # killed: never closed
-        fi = e["oct/frame_index"]
-        assert len(fi) > 0 and np.all(np.diff(fi) == 1)
-        sent = truth["oct/frame_index"][
-            (truth["oct/t_send_ns"] <= t_kill - 1_000_000_000) & (truth["oct/frame_index"] >= fi[0])
-        ]
-        missing = np.setdiff1d(sent, fi)
-        assert missing.size == 0, f"{missing.size} volumes sent > 1 s before the kill are missing"
-        assert e.n_wrench > 0 and e.n_labels >= e.n_volumes - 1  # a label may trail its volume
-
-
 def test_the_demo_command_line_is_accepted():
     import argparse
 
@@ -232,10 +163,50 @@ def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path)
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
     exp = out / "m" / "exp-000.h5"
-    assert str(out / "m") in p.stdout.replace("\n", "") and "truth file" in p.stdout
+    assert f"experiment files: {out / 'm'}/" in p.stdout and f"truth file: {truth}" in p.stdout
     assert (out / "m" / "exp-000.png").stat().st_size > 10_000
     with open_experiment(exp) as e:
         assert e.status == "complete" and 110 <= e.n_volumes <= 130
     t = open_truth(truth)  # the child closed its truth file: complete and readable
     assert len(t["oct/frame_index"]) > e.n_volumes and "#24" not in set(t["hexapod/command"])
     assert "ready" not in p.stderr
+
+
+def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(mock_rig, tmp_path):
+    from rig import bus
+
+    got: list = []
+    with bus.Publisher("tcp://127.0.0.1:0") as pub, bus.Subscriber(pub.endpoint, hwm=100000) as sub:
+        bus.connect(pub, sub)
+        stop = threading.Event()
+
+        def read() -> None:
+            while not stop.is_set():
+                m = sub.recv(50)
+                if m is not None:
+                    got.append((m.topic, m.header, None if m.array is None else m.array.shape))
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        try:
+            cfg = mock_rig.config().replace(**merged(FAST, NO_LIMIT))
+            plans = make_plans(cfg, SessionOptions(trajectory="spline", duration_s=2.0, seed=2))
+            Session(cfg, plans, tmp_path / "b", "b", quiet=True, publisher=pub).run()
+        finally:
+            stop.set()
+            reader.join()
+        gaps = dict(sub.gaps)
+    by = {t: [(h, shape) for tt, h, shape in got if tt == t] for t in bus.TOPICS}
+    assert len(by["volume"]) > 120 and by["volume"][0][1] == (32, 32, 430)
+    assert {"frame_index", "t_ns", "seq"} <= set(by["volume"][0][0])
+    w, shape = by["wrench"][-1]
+    assert shape == (6,) and len(w["tip"]) == 3
+    assert w["force_n"] == pytest.approx(float(np.linalg.norm(w["tip"])))
+    assert {"ft_sequence", "status", "t_ns"} <= set(w) and len(by["wrench"]) > 1000
+    assert len(by["pose"]) > 40 and by["pose"][0][1] == (6,)
+    kinds = [h["kind"] for h, _ in by["event"]]
+    assert "limits" in kinds and "start" in kinds
+    assert sum(gaps.values()) == 0
+    with open_experiment(tmp_path / "b" / "exp-000.h5") as e:
+        assert e.status == "complete" and e.trajectory["kind"] == "spline"
+        assert e.trajectory["dmax_mm"] == pytest.approx(e.trajectory["plan"]["depth_mm"])

@@ -66,9 +66,7 @@ def summarize(path: Path) -> dict[str, Any]:
             },
             "counters": e.counters,
             "trajectory": e.trajectory,
-            "events": [
-                {"t_s": (t - t0) / 1e9, "kind": k, "detail": d} for t, k, d in e.events
-            ],
+            "events": [{"t_s": (t - t0) / 1e9, "kind": k, "detail": d} for t, k, d in e.events],
         }
     return out
 

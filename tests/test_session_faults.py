@@ -1,0 +1,140 @@
+"""Session faults on the mock rig: a lost hexapod or OCT, kill -9, Ctrl-C, a refused config."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mocks.truth import open_truth
+from recorder import open_experiment
+from rig.session import SessionOptions
+from rig.session import run_session as run_session_cli
+from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, write_config
+
+pytest_plugins = ["mocks.pytest_plugin"]
+
+
+def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
+    s = run_session(
+        mock_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
+        on_start=lambda sess, plan: later(1.0, mock_rig.hexapod.drop_clients),
+    )  # fmt: skip
+    r = s.results[0]
+    assert r.status.startswith("aborted: hexapod connection lost"), r.status
+    assert s.failure and "hexapod" in s.failure
+    with open_experiment(r.path) as e:
+        assert e.status == r.status
+        assert e.n_volumes > 40  # what was recorded before the loss is kept
+        assert any(k == "stop" and "hexapod error" in d for _, k, d in e.events)
+    assert not any(t.name == "executor" and t.is_alive() for t in threading.enumerate())
+
+
+def test_a_lost_oct_mid_experiment_halts_motion_and_aborts_naming_it(mock_rig, tmp_path):
+    s = run_session(
+        mock_rig, tmp_path / "o", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
+        on_start=lambda sess, plan: later(1.0, mock_rig.oct.close),
+    )  # fmt: skip
+    r = s.results[0]
+    assert r.status.startswith("aborted: OCT lost (no volume for"), r.status
+    assert s.failure == r.status.removeprefix("aborted: ")
+    assert r.trip.cause == "stale volume stream"
+    with open_experiment(r.path) as e:
+        assert e.status == r.status and 40 < e.n_volumes < 100
+        assert e.n_wrench > 5 * e.n_volumes  # the force stream went on being recorded
+
+
+def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
+    cfg = write_config(
+        tmp_path / "rig.toml", mock_rig.endpoints, {"session": {"depth_max_mm": -1.0}}
+    )
+    code = run_session_cli(SessionOptions(config_path=cfg, out=tmp_path / "out", quiet=True))
+    assert code == 2
+    time.sleep(0.2)
+    assert mock_rig.hexapod is not None and mock_rig.hexapod.command_log == []
+    assert not (tmp_path / "out").exists()
+
+
+def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    out = tmp_path / "runs"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
+           "--out", str(out), "--session-id", "k", "--quiet", "--seed", "3"]  # fmt: skip
+    log = tmp_path / "session.log"
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+    path = out / "k" / "exp-000.h5"
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:  # until about 3 s of volumes are on disk
+            if path.exists():
+                try:
+                    with open_experiment(path) as e:
+                        if e.n_volumes > 180:
+                            break
+                except (OSError, ValueError, KeyError):
+                    pass
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        else:
+            pytest.fail("the session wrote no volumes in time")
+        time.sleep(0.37)
+        proc.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic_ns()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    mock_rig.truth.flush()
+    truth = open_truth(mock_rig.truth_path)
+    with open_experiment(path) as e:
+        assert e.status == "recording"  # killed: never closed
+        fi = e["oct/frame_index"]
+        assert len(fi) > 0 and np.all(np.diff(fi) == 1)
+        sent = truth["oct/frame_index"][
+            (truth["oct/t_send_ns"] <= t_kill - 1_000_000_000) & (truth["oct/frame_index"] >= fi[0])
+        ]
+        missing = np.setdiff1d(sent, fi)
+        assert missing.size == 0, f"{missing.size} volumes sent > 1 s before the kill are missing"
+        assert e.n_wrench > 0 and e.n_labels >= e.n_volumes - 1  # a label may trail its volume
+
+
+def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(mock_rig, tmp_path):
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "20",
+           "--experiments", "2", "--out", str(out), "--session-id", "c", "--seed", "4"]  # fmt: skip
+    log = tmp_path / "session.log"
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
+    path = out / "c" / "exp-000.h5"
+    try:
+        deadline = time.monotonic() + 40
+        while not path.exists():  # the experiment has started recording
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        time.sleep(1.5)
+        t_int = time.monotonic_ns()
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert code == 130, text
+    assert "interrupted by the operator" in text and "not run" in text
+    with open_experiment(path) as e:
+        assert e.status == "stopped: operator"
+        assert any(k == "stop" and "Ctrl-C" in d for _, k, d in e.events)
+    mock_rig.truth.flush()
+    truth = open_truth(mock_rig.truth_path)
+    cmds, t = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
+    assert np.any((cmds == "#24") & (t > t_int))
+    assert not (out / "c" / "exp-001.h5").exists()
