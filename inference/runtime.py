@@ -5,19 +5,21 @@ Why it is faster than the plain forward of the window per volume, while computin
 - Preprocessing runs once per frame, as the fixed operator of `inference.preprocess` (one matrix
   product along depth, then min-max), and the window keeps preprocessed frames.
 - Per-frame work is cached across the overlapping windows wherever it is exactly per-frame:
-  ResNet4D's stem (every temporal tap's 3D convolution of a frame is computed once when the frame
-  arrives; the window's stem output is the shift-add of the cached taps), and for models with a
+  ResNet4D's stem (every temporal tap's 3D convolution of a frame is computed once, at the first
+  estimate after the frame arrives; the window's stem output is the shift-add of the cached
+  taps), and for models with a
   per-frame first part (`frame_stem`: facResNet4D's spatial stem, ResNet3D-GRU's stem, the
   convGRU's input convolutions) that part's output per frame. Other models run the plain forward of
   the window.
 - An inference copy of the model has every batch norm (eval mode: a per-channel affine map from
   its running statistics) folded into the convolution or linear layer before it, Conv4d taps
   concatenated once, the first recurrent step specialised for its zero state (a convolution of
-  zeros is its bias), optionally bf16 weights and activations (CPUs with AMX, CUDA) and
-  channels-last 3D layouts.
+  zeros is its bias), optionally bf16 multiply-adds (CPUs with AMX, CUDA; fp32 between layers)
+  and channels-last 3D layouts.
 
 The original model is kept untouched: `reference()` is its plain fp32 forward on the current
-window, the yardstick of the tests and the naive baseline of `rig bench serve`.
+window. `reuse=False, fuse=False, bf16=False` gives the naive estimator (eager fp32 forward of
+the whole window per estimate) that `rig bench serve` compares against.
 """
 
 from __future__ import annotations
@@ -373,7 +375,9 @@ class _Ring:
     def item(self, j: int) -> torch.Tensor:
         """Item number j (0 = first pushed since reset); one of the newest n."""
         if not self.count - self.n <= j < self.count:
-            raise IndexError(f"item {j}: the ring holds items {self.count - self.n}..{self.count - 1}")
+            raise IndexError(
+                f"item {j}: the ring holds items {self.count - self.n}..{self.count - 1}"
+            )
         return self.buf[j % self.n]
 
     def newest(self) -> torch.Tensor:
@@ -464,6 +468,7 @@ class StreamingEstimator:
         self.preprocess_ns = 0
         self.encode_ns = 0
         self.encoded_last = 0
+        self.encoded_total = 0
         self._encoded = 0  # frames (counted as _frames.count) whose per-frame layers ran
         self.compute_ns = 0
 
@@ -596,6 +601,7 @@ class StreamingEstimator:
         for code in codes:
             self._codes.push(code)
         self._encoded = n
+        self.encoded_total += n - first
         return n - first
 
     def _encode(self, frames: torch.Tensor) -> torch.Tensor | None:

@@ -56,36 +56,6 @@ def config_overrides(endpoints: Mapping[str, Any]) -> dict:
     return out
 
 
-def _causal(world: Any):
-    """Causal providers: they read the world's committed history only, never ahead of now.
-
-    Two things break the world's history otherwise. A device mock that asks for a tick time
-    still in the future makes the world commit steps with the pose as it is now; a MOV that
-    arrives before that time then changes the past, and the indentation jumps (tens of um in
-    one step: newton-sized spikes of the rate-dependent force). And a query past the newest
-    committed step makes the world integrate a trial step of a few microseconds, whose rate
-    terms blow any small inconsistency up the same way. So every query is clamped to now and
-    read one world step back, inside committed history; the cost is a lag of at most one step
-    (1 ms at 1 kHz) between a device tick and the state it reports.
-    """
-    import time
-
-    dt = int(world.dt_ns)
-
-    def at(t_ns: int) -> int:
-        t = min(int(t_ns), time.monotonic_ns())
-        world.advance_to(t)
-        return t - dt
-
-    def wrench(t_ns: int):
-        return world.wrench_provider(at(t_ns))
-
-    def surface(t_ns: int):
-        return world.surface_provider(at(t_ns))
-
-    return wrench, surface
-
-
 class MockRig:
     """Every mock device of one simulated world; close() stops every thread and socket."""
 
@@ -154,7 +124,6 @@ class MockRig:
             hx = self.hexapod.start()
             self.world = World(cfg, self.hexapod.pose_at, self.truth, seed=self.seed)
             self.world.start()
-            wrench, surface = _causal(self.world)
             ft = cfg["ftsensor"]
             can_kw = {}
             if self.can is not None:
@@ -169,7 +138,7 @@ class MockRig:
                 counts_per_force=m["netft_counts_per_force"],
                 counts_per_torque=m["netft_counts_per_torque"],
                 noise_n=m["netft_noise_n"],
-                wrench_provider=wrench,
+                wrench_provider=self.world.wrench_provider,
                 clock=self._clock(0),
                 truth=self.truth,
                 seed=self.seed + 1,
@@ -182,7 +151,7 @@ class MockRig:
                 port=self.ports["oct"],
                 rate_hz=m["oct_rate_hz"],
                 shape=tuple(o["shape"]),
-                surface_provider=surface,
+                surface_provider=self.world.surface_provider,
                 clock=self._clock(1),
                 truth=self.truth,
                 seed=self.seed + 2,

@@ -5,8 +5,8 @@ position, the indentation of a (tilted) surface, and a contact force from a nonl
 viscoelastic model, and serves it to the Net F/T mock (the wrench at the sensor) and to the OCT
 mock (the surface dip and where the tip is in the field of view). It integrates on a fixed time
 grid (`rate_hz`, >= 1 kHz) in its own thread and records each step in the truth file; queries
-between steps interpolate, queries past the newest step integrate up to it first, so every
-consumer sees one consistent history whatever thread asks.
+between steps interpolate, queries past the newest step integrate up to it first (never past
+the present: see Causality), so every consumer sees one consistent history whatever thread asks.
 
 Geometry (DESIGN.md frames): pose [X Y Z mm, U V W deg], platform rotation R = Rx(U)·Ry(V)·Rz(W)
 (PI's order, pivot at the platform origin); the sensor sits at `tool.sensor_offset_mm` with
@@ -18,10 +18,19 @@ its normal tilted by `surface_tilt_deg` (about X, then Y). World Z is up; gravit
 
 Contact model, per material: quasi-linear viscoelasticity (Fung) on a nonlinear spring
 h(d) = d^n + c_layer * max(0, d - d_layer)^2 (d in mm; the layer term is the tissue's stiffer
-deeper structure), normal force F = k * (g_inf*h + sum q_i) + k * lam * h * d', where each
-Maxwell branch obeys q_i' = g_i * h' - q_i / tau_i. So force depends on indentation and its
-rate, relaxes at a held depth, and depends on history. F >= 0 (no adhesion). Lateral friction is
-regularised Coulomb, mu * F opposite the tip's tangential velocity.
+deeper structure), normal force F = k * (g_inf*h + sum q_i) + p, where each Maxwell branch
+obeys q_i' = g_i * h' - q_i / tau_i and the damping p follows k * lam * h * d' (Hunt-Crossley)
+through a first-order lag, p' = (k * lam * h * d' - p) / rate_tau_s. So force depends on
+indentation and its rate, relaxes at a held depth, and depends on history. F >= 0 (no adhesion).
+The lag is the damper acting through the material's own compliance (a Maxwell element with a fast
+relaxation, ~10-20 ms, as in tissue), so the true force is smooth wherever the motion is, instead
+of jumping with every change of the needle's speed. Lateral friction is regularised Coulomb, mu * F opposite the tip's tangential velocity.
+
+Causality: the world integrates on its grid only up to the present (the host clock, when it runs
+in its thread), because a pose at a future time can still change (a later MOV retargets it). A
+query past the newest committed step is clamped to the present and extrapolated linearly from
+the last two committed steps (at most one step ahead): no trial step of a few microseconds,
+whose rate terms would magnify any inconsistency, and nothing ever committed from a guessed pose.
 
 Public API:
     World(config, pose_at, truth=None, seed=0, rate_hz=None, t0_ns=None)
@@ -65,6 +74,7 @@ class Material:
     mu: float  # friction coefficient
     layer_depth_mm: float = math.inf  # stiffer structure below this indentation
     layer_gain: float = 0.0  # per mm^2
+    rate_tau_s: float = 0.020  # build-up time of the damping term (its Maxwell relaxation)
 
 
 MATERIALS: dict[str, Material] = {
@@ -209,6 +219,7 @@ class World:
         self._h = 0.0
         self._d = 0.0
         self._q = np.zeros(len(self.material.g))
+        self._p = 0.0  # the damping force, N (lags k * lam * h * d' by rate_tau_s)
         # history: columns t, indentation, tip force (tip frame, 3), wrench (6), tip xy (2)
         cap = int(history_s * self.rate_hz)
         self._cap = max(cap, 64)
@@ -230,6 +241,7 @@ class World:
         with getattr(self, "_lock", threading.RLock()):
             self.material = m
             self._q = np.zeros(len(m.g))
+            self._p = 0.0
 
     def set_roi_offset(self, offset_mm) -> None:
         """Move the OCT region of interest (mm, in the surface plane): a new speckle pattern."""
@@ -241,6 +253,7 @@ class World:
         """Forget the material's stress history (a fresh spot between experiments)."""
         with self._lock:
             self._q[:] = 0.0
+            self._p = 0.0
 
     # ------------------------------------------------------------------ the physics
     def _spring(self, d: float) -> float:
@@ -251,8 +264,8 @@ class World:
         return h
 
     def _step(self, t: int, state: tuple) -> tuple:
-        """One step from `state` (t, tip, h, d, q) to time t; pure apart from reading pose_at."""
-        t_prev, tip_prev, h_prev, d_prev, q_prev = state
+        """One step from `state` (t, tip, h, d, q, p) to time t; pure apart from reading pose_at."""
+        t_prev, tip_prev, h_prev, d_prev, q_prev, p_prev = state
         pose = np.asarray(self.pose_at(t), float)
         r_p = rotation(pose[3], pose[4], pose[5])
         tip = pose[:3] + r_p @ self.tool.tip_platform_mm
@@ -262,6 +275,7 @@ class World:
         h = self._spring(d)
         m = self.material
         q = q_prev.copy()
+        p = 0.0
         if dt > 0:
             dh = h - h_prev
             for i, (gi, tau) in enumerate(zip(m.g, m.tau_s, strict=True)):
@@ -269,12 +283,15 @@ class World:
                 q[i] = q[i] * e + gi * dh * (tau / dt) * (1.0 - e)
             d_rate = (d - d_prev) / dt
             v = (tip - tip_prev) / dt
+            if d > 0:
+                drive = m.k * m.lam_s_per_mm * h * d_rate
+                e = math.exp(-dt / m.rate_tau_s) if m.rate_tau_s > 0 else 0.0
+                p = p_prev * e + drive * (1.0 - e)
         else:  # the first step: the material starts relaxed at whatever depth it is
-            d_rate = 0.0
             v = np.zeros(3)
         fn = 0.0
         if d > 0:
-            fn = max(0.0, m.k * (m.g_inf * h + float(q.sum())) + m.k * m.lam_s_per_mm * h * d_rate)
+            fn = max(0.0, m.k * (m.g_inf * h + float(q.sum())) + p)
         force = fn * self.normal
         if fn > 0:
             vt = v - (v @ self.normal) * self.normal
@@ -288,7 +305,7 @@ class World:
         row[4:10] = wrench
         row[10] = rel @ self.plane_x - self.roi_offset_mm[0]
         row[11] = rel @ self.plane_y - self.roi_offset_mm[1]
-        return (t, tip, h, d, q), row
+        return (t, tip, h, d, q, p), row
 
     def _commit(self, t: int, row: np.ndarray) -> None:
         if self._n == len(self._hist_t):
@@ -311,7 +328,7 @@ class World:
             if self._t is None:
                 if t_ns < self._t0:
                     return
-                state, row = self._step(self._t0, (None, None, 0.0, 0.0, self._q))
+                state, row = self._step(self._t0, (None, None, 0.0, 0.0, self._q, 0.0))
                 self._set_state(state)
                 self._commit(self._t0, row)
             while self._t + self.dt_ns <= t_ns:
@@ -320,23 +337,30 @@ class World:
                 self._commit(state[0], row)
 
     def _state(self) -> tuple:
-        return (self._t, self._tip, self._h, self._d, self._q)
+        return (self._t, self._tip, self._h, self._d, self._q, self._p)
 
     def _set_state(self, s: tuple) -> None:
-        self._t, self._tip, self._h, self._d, self._q = s
+        self._t, self._tip, self._h, self._d, self._q, self._p = s
 
     def _row_at(self, t_ns: int) -> np.ndarray:
         t_ns = int(t_ns)
         with self._lock:
-            horizon = t_ns
-            if self._thread is not None:  # running on the host clock: never commit the future
-                horizon = min(t_ns, time.monotonic_ns() + 20_000_000)
-            self.advance_to(horizon)
+            if self._thread is not None:  # running on the host clock: the future is not known
+                t_ns = min(t_ns, time.monotonic_ns())
+            self.advance_to(t_ns)
             if self._t is None:  # before the world began: the first state
                 self.advance_to(self._t0)
                 return self._hist[0].copy()
-            if t_ns > self._t:  # between the newest grid step and the next: a trial step
-                _, row = self._step(t_ns, self._state())
+            if t_ns > self._t:  # less than one step past the newest: extrapolate, commit nothing
+                n = self._n
+                if n < 2:
+                    return self._hist[n - 1].copy()
+                a, b = self._hist[n - 2], self._hist[n - 1]
+                if b[0] == 0.0 or a[0] == 0.0:  # out of (or just making) contact: hold
+                    return b.copy()
+                f = (t_ns - self._hist_t[n - 1]) / (self._hist_t[n - 1] - self._hist_t[n - 2])
+                row = b + min(f, 1.0) * (b - a)
+                row[0] = max(row[0], 0.0)
                 return row
             ts = self._hist_t[: self._n]
             i = int(np.searchsorted(ts, t_ns))

@@ -6,8 +6,9 @@ Volumes stay on disk (`exp.volume(i)`, `exp.volumes[a:b]`); everything else is n
 
     open_experiment(path) -> Experiment   (a context manager)
         .schema .session_id .experiment_index .software_version .created_utc .status
-        .config_text .trajectory (dict) .counters (dict) .attrs (all root attributes)
+        .config_text .trajectory (dict) .counters (dict) .estimator (dict) .attrs (all root attrs)
         exp["force/tip"] ... any dataset path -> ndarray;  .n_volumes .n_wrench .n_poses
+        .n_estimates (rows of /estimate/*: empty in sessions run without an estimator)
         .volume(i) -> (32, 32, 430) uint16;  .volumes (h5py dataset, cut to n_volumes)
         .events -> list of (t_ns, kind, detail);  .refresh() (re-read a live file);  .close()
 """
@@ -52,11 +53,13 @@ class Experiment:
         f = self._f
         if f.swmr_mode:
             for name in LAYOUT:
-                f[name].refresh()
+                if name in f:
+                    f[name].refresh()
         self.attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
         self._len = {}
         for stream, names in STREAMS.items():
-            self._len[stream] = min(f[n].shape[0] for n in names)
+            # a stream missing from the file (older writers had no /estimate) reads as empty
+            self._len[stream] = min(f[n].shape[0] if n in f else 0 for n in names)
         self._len["label"] = min(self._len["label"], self._len["volume"])
         self._cache: dict[str, np.ndarray] = {}
 
@@ -93,6 +96,11 @@ class Experiment:
     def counters(self) -> dict:
         return json.loads(_text(self.attrs.get("counters", "{}")) or "{}")
 
+    @property
+    def estimator(self) -> dict:
+        """The live estimator whose output is in /estimate ({} when none ran)."""
+        return json.loads(_text(self.attrs.get("estimator", "{}")) or "{}")
+
     # ------------------------------------------------------------------ arrays
     def _stream_of(self, name: str) -> str:
         for stream, names in STREAMS.items():
@@ -106,7 +114,11 @@ class Experiment:
             return self.volumes[:]
         if name not in self._cache:
             n = self._len[self._stream_of(name)]
-            self._cache[name] = self._f[name][:n]
+            if name in self._f:
+                self._cache[name] = self._f[name][:n]
+            else:
+                row = LAYOUT[name][1] or ()
+                self._cache[name] = np.zeros((0, *row), dtype=LAYOUT[name][0])
         return self._cache[name]
 
     @property
@@ -124,6 +136,10 @@ class Experiment:
     @property
     def n_poses(self) -> int:
         return self._len["pose"]
+
+    @property
+    def n_estimates(self) -> int:
+        return self._len["estimate"]
 
     @property
     def volumes(self) -> h5py.Dataset:

@@ -9,11 +9,14 @@ file about once a second. `close(status)` writes everything already received, th
 
 Counters per stream: received (accepted by put), dropped (queue full or after close), written,
 rejected (bad input the writer refused, recorded as an `error` event), gaps (missing counter
-values seen in what was received), gap_events; labels: valid, invalid.
+values seen in what was received: Net F/T `rdt_sequence`, OCT frame index, the estimator's `seq`),
+gap_events; labels: valid, invalid.
 
     Recorder(writer, *, wrench_period_ns=2_000_000, queue_size=4096, label_latency_ns=50_000_000)
         .start(); .put_volume(volume); .put_wrench(sample, tip, wrench=None)
         .put_pose(t_ns, pose, target); .put_event(t_ns, kind, detail)
+        .put_estimate(header, t_recv_ns)   (the bus `estimate` header: seq, t_ns, frame_index,
+                                            horizon, force, latency_ns)
         .counters -> dict;  .close(status) -> dict (final counters)
     `volume` has frame_index, t_ns, t_recv_ns, data (drivers.oct.Volume); `sample` has t_ns,
     t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench (drivers.ftsensor.WrenchSample).
@@ -46,15 +49,16 @@ class Recorder:
     ):
         self.writer = writer
         self._queues = {
-            s: queue.Queue(maxsize=queue_size) for s in ("volume", "wrench", "pose", "event")
+            s: queue.Queue(maxsize=queue_size)
+            for s in ("volume", "wrench", "pose", "estimate", "event")
         }
         self._counts = {
             s: {"received": 0, "dropped": 0, "written": 0, "rejected": 0} for s in self._queues
         }
-        for s in ("volume", "wrench"):
+        for s in ("volume", "wrench", "estimate"):
             self._counts[s].update(gaps=0, gap_events=0)
         self._labels = {"valid": 0, "invalid": 0}
-        self._last_seq: dict[str, int | None] = {"volume": None, "wrench": None}
+        self._last_seq: dict[str, int | None] = {"volume": None, "wrench": None, "estimate": None}
         self._labeler = Labeler(wrench_period_ns, latency_ns=label_latency_ns)
         self._wake = threading.Event()
         self._closing = threading.Event()
@@ -92,6 +96,10 @@ class Recorder:
 
     def put_event(self, t_ns: int, kind: str, detail: str = "") -> bool:
         return self._put("event", (t_ns, kind, detail))
+
+    def put_estimate(self, header: dict, t_recv_ns: int) -> bool:
+        """An `estimate` message's header (DESIGN.md, Bus) and when this process received it."""
+        return self._put("estimate", (header, t_recv_ns))
 
     @property
     def counters(self) -> dict:
@@ -183,6 +191,18 @@ class Recorder:
                 self._count("pose", "written")
             except (WriterError, TypeError, ValueError) as e:
                 self._reject("pose", e)
+        for h, t_recv in self._drain("estimate"):
+            n += 1
+            try:
+                w.append_estimate(
+                    h["seq"], h["t_ns"], h["frame_index"], h.get("horizon", 0), h["force"],
+                    h.get("latency_ns", -1), t_recv,
+                )  # fmt: skip
+            except (WriterError, TypeError, ValueError, KeyError) as e:
+                self._reject("estimate", e)
+                continue
+            self._count("estimate", "written")
+            self._gap("estimate", int(h["seq"]), int(t_recv), None)
         for t_ns, kind, detail in self._drain("event"):
             n += 1
             self._write_event(t_ns, kind, detail)

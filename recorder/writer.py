@@ -14,6 +14,7 @@ buffered, so bad input raises a ValueError naming the field and never reaches th
         .append_wrench(t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip)
         .append_wrenches(...same, as arrays of M rows...)
         .append_pose(t_ns, pose, target);  .append_poses(t_ns, poses, targets)
+        .append_estimate(seq, t_ns, frame_index, horizon, force, latency_ns, t_recv_ns)
         .event(t_ns, kind, detail);  .set_counters(dict);  .maybe_flush();  .flush()
         .close(status)   "complete", "stopped: <reason>" or "aborted: <reason>"
 """
@@ -54,6 +55,13 @@ LAYOUT: dict[str, tuple[Any, tuple[int, ...] | None, str]] = {
     "label/force": ("f4", (), "N"),
     "label/force_vector": ("f4", (3,), "N"),
     "label/valid": ("?", (), "1"),
+    "estimate/seq": ("i8", (), "1"),
+    "estimate/t_ns": ("i8", (), "ns"),
+    "estimate/frame_index": ("i8", (), "1"),
+    "estimate/horizon": ("i4", (), "frames"),
+    "estimate/force": ("f4", (), "N"),
+    "estimate/latency_ns": ("i8", (), "ns"),
+    "estimate/t_recv_ns": ("i8", (), "ns"),
     "events": (EVENT_DTYPE, (), "t_ns: ns"),
 }
 STREAMS = {
@@ -64,6 +72,10 @@ STREAMS = {
         "force/status", "force/counts", "force/wrench", "force/tip",
     ),
     "pose": ("hexapod/t_ns", "hexapod/pose", "hexapod/target"),
+    "estimate": (
+        "estimate/seq", "estimate/t_ns", "estimate/frame_index", "estimate/horizon",
+        "estimate/force", "estimate/latency_ns", "estimate/t_recv_ns",
+    ),
     "event": ("events",),
 }  # fmt: skip
 NOTES = {
@@ -71,6 +83,13 @@ NOTES = {
     "force/tip": "needle-tip frame (z along the needle, x from platform x; recorder.transform)",
     "label/force": "tip force magnitude at each volume's t_ns; NaN where invalid",
     "oct/t_ns": "de-jittered host time of the middle of the acquisition window",
+    "estimate/seq": "the estimator's own sequence number (a jump: estimates lost on the bus)",
+    "estimate/t_ns": "t_ns of the newest volume the estimate used (/oct/t_ns)",
+    "estimate/frame_index": "frame index of that volume (/oct/frame_index)",
+    "estimate/horizon": "f: the estimate is for the time of frame frame_index + horizon",
+    "estimate/force": "estimated (horizon 0) or predicted (horizon > 0) tip force magnitude",
+    "estimate/latency_ns": "from the volume's publish on the bus to the estimate's publish",
+    "estimate/t_recv_ns": "host time the session received the estimate",
 }
 
 
@@ -117,6 +136,7 @@ class ExperimentWriter:
         flush_interval_s: float = 0.5,
         volume_shape: tuple[int, ...] = (32, 32, 430),
         created_utc: str | None = None,
+        estimator_json: str | dict | None = None,
     ):
         if compression not in COMPRESSIONS:
             raise WriterError(f"compression = {compression!r}: must be one of {COMPRESSIONS}")
@@ -162,6 +182,9 @@ class ExperimentWriter:
         a["status"] = "recording"
         a["counters"] = "{}"
         a["compression"] = compression
+        if estimator_json is not None and not isinstance(estimator_json, str):
+            estimator_json = json.dumps(estimator_json)
+        a["estimator"] = estimator_json or "{}"  # model, horizon, checkpoint of /estimate
         self._ds: dict[str, h5py.Dataset] = {}
         for name, (dtype, shape, units) in LAYOUT.items():
             if shape is None:
@@ -275,6 +298,23 @@ class ExperimentWriter:
         for name, col in cols.items():
             self._buf[name].extend(col)
         self.rows["pose"] += k
+        self.maybe_flush()
+
+    def append_estimate(
+        self, seq, t_ns, frame_index, horizon, force, latency_ns, t_recv_ns
+    ) -> None:
+        """One estimate from the bus (DESIGN.md `estimate` header) and when it arrived."""
+        self._check_open()
+        vals = {
+            "estimate/seq": _field("estimate/seq", seq, (), "i"),
+            "estimate/t_ns": _field("estimate/t_ns", t_ns, (), "i"),
+            "estimate/frame_index": _field("estimate/frame_index", frame_index, (), "i"),
+            "estimate/horizon": _field("estimate/horizon", horizon, (), "i"),
+            "estimate/force": _field("estimate/force", force, (), "f"),
+            "estimate/latency_ns": _field("estimate/latency_ns", latency_ns, (), "i"),
+            "estimate/t_recv_ns": _field("estimate/t_recv_ns", t_recv_ns, (), "i"),
+        }
+        self._push("estimate", vals)
         self.maybe_flush()
 
     def event(self, t_ns: int, kind: str, detail: str = "") -> None:

@@ -17,8 +17,6 @@ import pytest
 from mocks.rig import MockRig, config_overrides
 from rig.config import load
 
-pytest_plugins = ["mocks.pytest_plugin"]
-
 PORT_ARGS = ["--hexapod-port", "0", "--netft-udp-port", "0", "--netft-tcp-port", "0",
              "--netft-http-port", "0", "--oct-port", "0"]  # fmt: skip
 

@@ -165,3 +165,20 @@ def test_big_endian_input_goes_out_little_endian():
     (f,) = Decoder().feed(encode_frame(0, 0, data))
     np.testing.assert_array_equal(f.data, data)
     assert encode_frame(0, 0, data) == encode_frame(0, 0, data.astype("<u2"))
+
+
+def test_each_frame_carries_the_receive_tag_of_the_chunk_that_held_its_first_byte():
+    a, b, c = (encode_frame(i, 0, small(i)) for i in range(3))
+    dec = Decoder()
+    assert dec.feed(b"xy" + a[:10], t_ns=100) == []  # two stray bytes, then a's header starts
+    (f,) = dec.feed(a[10:] + b[:5], t_ns=200)
+    assert (f.frame_index, f.t_start_ns) == (0, 100)
+    got = dec.feed(b[5:] + c, t_ns=300)
+    assert [(f.frame_index, f.t_start_ns) for f in got] == [(1, 200), (2, 300)]
+    # a rejected frame's bytes do not shift the tags of the frame found after it
+    bad = bytearray(encode_frame(3, 0, small(3)))
+    bad[-10] ^= 0xFF
+    dec.feed(bytes(bad), t_ns=400)
+    (f,) = dec.feed(encode_frame(4, 0, small(4)), t_ns=500)
+    assert (f.frame_index, f.t_start_ns) == (4, 500)
+    assert Decoder().feed(a)[0].t_start_ns is None  # untagged bytes: no time

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from drivers.oct import OCTConnectionError, StreamGrabber
+from drivers.oct.protocol import encode_frame
 from mocks.clock import DeviceClock
 from mocks.oct import OCTMock, Surface
 
@@ -278,3 +279,56 @@ def test_send_time_fit_forgets_a_late_start_and_ignores_late_bursts():
     assert fit.restarts >= 1 and fit.late >= 5
     assert np.max(np.abs(errors)) < 1_500_000
     assert fit.rate == pytest.approx(scale, abs=50e-6)
+
+
+def test_receive_time_is_the_headers_arrival_not_the_end_of_the_transfer():
+    """A frame grabber stamps a frame at its start: a slow transfer must not delay its time."""
+    data = np.zeros(SMALL, np.uint16)
+    frame = encode_frame(0, 123, data)
+    srv = socket.create_server(("127.0.0.1", 0))
+    sent = {}
+
+    def serve():
+        c, _ = srv.accept()
+        with c:
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sent["head"] = time.monotonic_ns()
+            c.sendall(frame[:60])
+            time.sleep(0.2)
+            sent["rest"] = time.monotonic_ns()
+            c.sendall(frame[60:])
+            time.sleep(0.3)
+
+    t = threading.Thread(target=serve)
+    t.start()
+    try:
+        with StreamGrabber(f"tcp://127.0.0.1:{srv.getsockname()[1]}", shape=SMALL) as g:
+            g.start()
+            v = g.get(timeout=3)
+    finally:
+        t.join()
+        srv.close()
+    assert v is not None and v.t_device_ns == 123
+    assert sent["head"] <= v.t_recv_ns < sent["rest"]
+
+
+def test_the_mock_takes_the_surface_at_mid_acquisition_only_once_that_time_has_passed(truth):
+    asked = []
+
+    def provider(t_ns):
+        asked.append((t_ns, time.monotonic_ns()))
+        return Surface()
+
+    m = OCTMock(surface_provider=provider, truth=truth, shape=SMALL, clock=drifting_clock())
+    m.start()
+    try:
+        with StreamGrabber(m.url, shape=SMALL) as g:
+            g.start()
+            collect_until(g, lambda vs: len(vs) >= 20)
+    finally:
+        m.close()
+    with truth.lock:
+        mids = {t_mid for _, t_mid in truth.sent.values()}
+    assert len(asked) >= 20
+    assert all(now >= t for t, now in asked)  # never a guess of the future
+    assert mids <= {t for t, _ in asked}  # each sent frame shows the state at its own t_mid

@@ -158,6 +158,25 @@ def test_reset_and_a_restarted_frame_index_start_a_fresh_window():
     assert est.restarts == 1 and not est.ready()
 
 
+@pytest.mark.parametrize("name", ["resnet4d", "cgru-resnet2d"])
+def test_frames_pushed_between_estimates_are_encoded_once_at_the_next_estimate(name):
+    """The service pushes every volume it drained, then estimates once: the frames pushed since
+    the last estimate are encoded together; frames that left the window are never encoded."""
+    model = _model(name)
+    est = StreamingEstimator(model, bf16=False)
+    raw = _raw(20, seed=4)
+    frames = [_dataset_frame(r, models.INPUTS[name]) for r in raw]
+    plan = [(6, 6), (3, 3), (1, 1), (10, 6)]  # (volumes pushed, frames encoded at the estimate)
+    i = 0
+    for pushed, encoded in plan:
+        for _ in range(pushed):
+            est.push(raw[i], i, 0)
+            i += 1
+        got = est.estimate()
+        assert est.encoded_last == encoded
+        assert got == pytest.approx(_plain_forward(model, frames[i - 6 : i]), rel=1e-5)
+
+
 def test_missing_frame_indices_are_counted_as_gaps():
     est = StreamingEstimator(_model("resnet3d-s"), bf16=False)
     for i in (0, 1, 4, 5, 9):

@@ -17,8 +17,6 @@ from rig import safety
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Watchdog
 from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session
 
-pytest_plugins = ["mocks.pytest_plugin"]
-
 
 def _sample(seq: int, fz: float) -> SimpleNamespace:
     return SimpleNamespace(

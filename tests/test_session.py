@@ -15,12 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
-from scipy.spatial.transform import Rotation
 
 from mocks.rig import start_mock_rig
 from mocks.truth import open_truth
 from recorder import open_experiment
-from recorder.transform import TipTransform
 from rig.session import Session, SessionOptions, make_plans
 from tests._session_helpers import (
     FAST,
@@ -29,10 +27,6 @@ from tests._session_helpers import (
     merged,
     run_session,
 )
-
-pytest_plugins = ["mocks.pytest_plugin"]
-
-G = 9.80665
 
 
 @pytest.fixture(scope="module")
@@ -99,24 +93,23 @@ def test_labels_match_the_true_tip_force_within_5_mN(recorded):
 
 
 def test_tip_frame_forces_match_the_truth_for_a_tilted_tool(recorded):
-    e, truth, tool, r = recorded["exp"], recorded["truth"], recorded["tool"], recorded["result"]
+    e, truth, r = recorded["exp"], recorded["truth"], recorded["result"]
     uvw = r.plan.orientation_deg
     assert max(abs(a) for a in uvw) > 1.0  # the drawn orientation really tilts the tool
     seq = e["force/ft_sequence"]
     j = np.searchsorted(truth["netft/ft_sequence"], seq)
     assert np.array_equal(truth["netft/ft_sequence"][j], seq)
-    true_sensor = truth["netft/wrench_true"][j, :3]
-    # gravity of the tool in the sensor frame, computed here independently (scipy's intrinsic
-    # XYZ Euler angles are PI's U -> V -> W)
-    r_ws = Rotation.from_euler("XYZ", uvw, degrees=True).as_matrix()
-    gravity = r_ws.T @ np.array([0.0, 0.0, -tool["mass_kg"] * G])
-    r_tip = TipTransform.from_tool(tool).r
-    expected = (true_sensor - gravity) @ r_tip.T
+    # the truth's tip force is in the same tip frame as the recorder's: compared as it is, at the
+    # true time of each sample (bias, tool gravity and the frame change must all be right)
+    t_true = truth["netft/t_send_ns"][j].astype(float)
+    expected = interp_rows(t_true, truth["tip/t_ns"].astype(float), truth["tip/force"])
     err = e["force/tip"] - expected
-    assert np.all(np.abs(err.mean(axis=0)) < 0.002), err.mean(axis=0)  # bias and gravity gone
-    assert np.all(np.sqrt((err**2).mean(axis=0)) < 0.006)  # what is left is the sensor noise
+    mean, rms = err.mean(axis=0), np.sqrt((err**2).mean(axis=0))
+    assert np.all(np.abs(mean) < 0.002), f"mean error {mean} N"  # bias and gravity gone
+    assert np.all(rms < 0.006), f"RMS error {rms} N"  # what is left is the sensor noise
     contact = np.linalg.norm(expected, axis=1) > 0.1
     assert contact.sum() > 500  # the needle really pressed in during the experiment
+    assert np.all(np.abs(expected[contact]).max(axis=0) > 0.005)  # every axis carries force
 
 
 def test_events_trajectory_and_config_are_stored(recorded):

@@ -18,8 +18,6 @@ from rig.session import SessionOptions
 from rig.session import run_session as run_session_cli
 from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, write_config
 
-pytest_plugins = ["mocks.pytest_plugin"]
-
 
 def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
     s = run_session(

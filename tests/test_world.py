@@ -225,3 +225,83 @@ def test_running_world_records_truth_tip_at_1khz(cfg, tmp_path):
     assert np.allclose(tr.tip.indentation, 1.0)
     assert np.linalg.norm(f_live) == pytest.approx(np.linalg.norm(tr.tip.force[-1]), rel=0.05)
     assert not w._thread
+
+
+def test_a_running_world_never_asks_for_a_pose_in_the_future(cfg):
+    """A future pose can still change (a later MOV): the world integrates only up to now."""
+    z0 = cfg["mock"]["surface_z_mm"]
+    asked = []
+
+    def pose_at(t):
+        asked.append((t, time.monotonic_ns()))
+        return np.array([0.0, 0.0, z0 - 1.0, 0, 0, 0])
+
+    w = World(cfg, pose_at)
+    try:
+        w.start()
+        time.sleep(0.05)
+        for _ in range(20):
+            now = time.monotonic_ns()
+            w.tip_force_at(now + 30_000_000)  # device mocks may ask ahead
+            w.wrench_provider(now + 5_000_000)
+            w.surface_at(now + 1_000_000_000)
+            time.sleep(0.002)
+    finally:
+        w.close()
+    assert len(asked) > 50
+    assert all(t <= at for t, at in asked)
+
+
+def test_a_query_past_the_newest_step_extrapolates_and_commits_nothing(cfg):
+    z0 = cfg["mock"]["surface_z_mm"]
+    w = World(cfg, z_path(lambda t: z0 - 1.0 * t), t0_ns=0)
+    w.advance_to(2 * S)
+    steps = w.steps
+    half = 2 * S + w.dt_ns // 2
+    assert w.indentation_at(half) == pytest.approx(2.0005)  # the ramp, half a step on
+    assert w.steps == steps  # no trial step integrated or committed
+
+
+def test_damping_builds_up_over_its_time_constant_instead_of_jumping(cfg):
+    """A sudden change of speed in contact: the rate term follows it smoothly (no spike)."""
+    z0 = cfg["mock"]["surface_z_mm"]
+    t1, v = 1.0, 2.0  # hold 1.5 mm deep, then push on at 2 mm/s
+    w = World(cfg, z_path(lambda t: z0 - 1.5 - v * max(0.0, t - t1)), t0_ns=0)
+    m = w.material
+    f0 = force(w, t1)
+    jump = m.k * m.lam_s_per_mm * 1.5**m.n * v  # what an instantaneous damper would add
+    f_1ms = force(w, t1 + 0.001)
+    assert f_1ms - f0 < 0.25 * jump
+    # after a few time constants the damping is fully there: faster is firmer at the same depth
+    slow = World(cfg, z_path(lambda t: z0 - 1.5 - 0.05 * max(0.0, t - t1)), t0_ns=0)
+    t_at = t1 + 0.2 / v
+    f_fast = force(w, t_at)
+    f_slow = force(slow, t1 + 0.2 / 0.05)
+    assert f_fast - f_slow > 0.5 * m.k * m.lam_s_per_mm * 1.7**m.n * v
+
+
+def test_the_true_force_is_smooth_under_streamed_hexapod_targets(cfg):
+    """The hexapod mock's servo and the material's damping: no stop-and-go force ripple."""
+    from mocks.hexapod.motion import MotionModel
+
+    z0 = cfg["mock"]["surface_z_mm"]
+    hx = MotionModel(reference_time_s=0.0, velocity=50.0)
+    hx.start_reference(0)
+    hx.move(0, {2: z0 - 1.0})  # 1 mm deep well before the streaming starts
+    f_hz, amp = 0.5, 1.0
+    hx.set_velocity(1.25 * 2 * np.pi * f_hz * amp)
+    w = World(cfg, hx.pose_at, t0_ns=0)
+    w.advance_to(S)
+    rng = np.random.default_rng(1)
+    for k in range(300):  # 3 s of 100 Hz MOVs with up to 2 ms of jitter, integrated causally
+        t_cmd = S + k * 10_000_000 + int(rng.uniform(0, 2_000_000))
+        w.advance_to(t_cmd)
+        hx.move(t_cmd, {2: z0 - 1.0 - amp * (1 - np.cos(2 * np.pi * f_hz * (k + 1) * 0.01))})
+    f = np.array([np.linalg.norm(w.tip_force_at(t)) for t in range(S, 4 * S, w.dt_ns)])
+    assert f.max() > 0.9  # it really pressed in, 1 to 3 mm
+    step = np.abs(np.diff(f)) * 1000  # mN per ms; the sine itself gives up to ~4
+    # (a platform that dashes to each target and stops, with an instant damper: ~40)
+    assert step.max() < 12.0 and np.percentile(step, 99) < 8.0, (
+        step.max(),
+        np.percentile(step, 99),
+    )

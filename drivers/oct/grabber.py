@@ -24,7 +24,7 @@ log = logging.getLogger("drivers.oct")
 class Volume(NamedTuple):
     frame_index: int
     t_device_ns: int  # acquisition start, device clock
-    t_recv_ns: int  # host monotonic_ns when the whole frame had arrived
+    t_recv_ns: int  # host monotonic_ns when the frame arrived (a stream: its header's arrival)
     t_ns: int  # de-jittered host time of the middle of the acquisition window + latency offset
     data: np.ndarray  # uint16 (32, 32, 430) or as configured; read-only
 

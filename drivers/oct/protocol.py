@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -57,6 +58,7 @@ class Frame(NamedTuple):
     frame_index: int
     t_device_ns: int
     data: np.ndarray  # read-only, shape and dtype from the header
+    t_start_ns: int | None = None  # the t_ns fed with the bytes that held the frame's magic
 
 
 def header_len(ndim: int) -> int:
@@ -127,11 +129,17 @@ class Decoder:
     A frame whose header or payload fails its check is rejected and counted once in `corrupted`;
     the decoder then scans forward for the next magic (`skipped_bytes` counts what it threw away).
     Bytes that are not a frame start while the decoder is in sync count as one corruption too.
+
+    feed(data, t_ns) may tag each chunk with its receive time; a frame then carries, as
+    t_start_ns, the tag of the chunk its first byte came in (a frame grabber stamps the frame's
+    start, not the end of a megabyte-long transfer).
     """
 
     def __init__(self, max_payload: int = MAX_PAYLOAD):
         self.max_payload = max_payload
         self._buf = bytearray()
+        self._base = 0  # stream offset of _buf[0]
+        self._marks: deque[tuple[int, int]] = deque()  # (stream offset after a chunk, its t_ns)
         self._in_sync = True
         self.frames = 0
         self.corrupted = 0
@@ -145,19 +153,33 @@ class Decoder:
 
     def reset(self) -> None:
         """Forget a partial frame (after a reconnect the stream starts at a frame boundary)."""
-        self._buf.clear()
+        self._consume(len(self._buf))
+        self._marks.clear()
         self._in_sync = True
+
+    def _consume(self, n: int) -> None:
+        del self._buf[:n]
+        self._base += n
+        marks = self._marks
+        while marks and marks[0][0] <= self._base:
+            marks.popleft()
+
+    def _start_time(self) -> int | None:
+        """The tag of the chunk that holds _buf[0]."""
+        return self._marks[0][1] if self._marks else None
 
     def _reject(self, why: str) -> None:
         if self._in_sync:
             self.corrupted += 1
         self._in_sync = False
         self.last_error = why
-        del self._buf[:1]  # the magic itself; the next scan finds the following one
+        self._consume(1)  # the magic itself; the next scan finds the following one
         self.skipped_bytes += 1
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+    def feed(self, data: bytes | bytearray | memoryview, t_ns: int | None = None) -> list[Frame]:
         self._buf += data
+        if t_ns is not None and len(data):
+            self._marks.append((self._base + len(self._buf), int(t_ns)))
         out: list[Frame] = []
         buf = self._buf
         while True:
@@ -203,11 +225,12 @@ class Decoder:
             if zlib.crc32(payload) != pcrc:
                 self._reject(f"payload CRC32 mismatch (frame_index {index})")
                 continue
-            del buf[: end + 4]
+            t_start = self._start_time()
+            self._consume(end + 4)
             self._in_sync = True
             self.frames += 1
             data = np.frombuffer(payload, dtype=DTYPES[code]).reshape(shape)
-            out.append(Frame(index, t_dev, data))
+            out.append(Frame(index, t_dev, data, t_start))
 
     def _check_header(self, hlen: int, plen: int, code: int, ndim: int) -> str | None:
         if not 1 <= ndim <= MAX_NDIM or hlen != header_len(ndim):
@@ -223,5 +246,5 @@ class Decoder:
             self.corrupted += 1
             self.last_error = f"{n} bytes between frames that are not a frame"
         self._in_sync = False
-        del self._buf[:n]
+        self._consume(n)
         self.skipped_bytes += n

@@ -1,15 +1,18 @@
 """StreamGrabber: reads the framed TCP stream of docs/oct-stream.md (the OCT computer's adapter).
 
-Timing: each frame carries t_device_ns, the acquisition start on the OCT's own clock. A ClockFit of
-receive time against t_device_ns tracks the lower envelope of the receive times, i.e. the *send*
-time of a frame as a function of its acquisition start. The adapter sends a frame when its
-acquisition ends, so the fitted value is the host time of the end of the window, and
+Timing: each frame carries t_device_ns, the acquisition start on the OCT's own clock. The receive
+time of a frame is stamped when its first bytes (the header) arrive, as a frame grabber stamps a
+frame at its start: the ~1 MB transfer behind the header, and however long this process takes to
+read it, add nothing. A ClockFit of that receive time against t_device_ns tracks the lower
+envelope, i.e. the *send* time of a frame as a function of its acquisition start. The adapter
+sends a frame when its acquisition ends, so the fitted value is the host time of the end of the
+window, and
 
     t_ns = fit(t_device_ns) - period / 2 + latency_offset_ns
 
 is the host time of the middle of the window (period in host ns = fitted rate * 1e9 / rate_hz).
 latency_offset_ns absorbs what the envelope cannot see: a constant delay between acquisition end
-and send on the adapter, and the transfer time of one volume.
+and send on the adapter (and a link's fixed latency).
 
 A lost connection is reported (event "disconnected", counter `disconnects`), the partial frame is
 discarded (it is not data yet) and the grabber reconnects with exponential backoff from
@@ -200,12 +203,12 @@ class StreamGrabber(FrameGrabber):
             t_recv = time.monotonic_ns()
             self.counters["bytes"] += n
             before = self._decoder.corrupted
-            frames = self._decoder.feed(view[:n])
+            frames = self._decoder.feed(view[:n], t_recv)
             if self._decoder.corrupted != before:
                 self.counters["corrupted"] += self._decoder.corrupted - before
                 self._event("corrupted", self._decoder.last_error or "corrupted frame")
             for f in frames:
-                self._frame(f, t_recv)
+                self._frame(f, t_recv if f.t_start_ns is None else f.t_start_ns)
 
     def _frame(self, f, t_recv: int) -> None:
         if f.data.shape != self.shape or f.data.dtype != self.dtype:

@@ -2,9 +2,11 @@
 
 Timing follows a free-running device: frame k is acquired over [start_k, start_k + period] with
 start_k = start_0 + k * period on the DEVICE clock (mocks.clock.DeviceClock: offset and drift), so
-the host sees the device's drift. The surface is rendered at the true host time of the middle of
-the window; t_device_ns is the device clock at acquisition start; the frame is sent when the
-acquisition ends plus one transport delay (clock.delay_ns()). Frames are acquired whether or not
+the host sees the device's drift. The surface is the world's state at the true host time of the
+middle of the window, taken just after that time has passed (never a guess of the future) and
+rendered before the window ends; t_device_ns is the device clock at acquisition start; the frame
+is sent when the acquisition ends plus one transport delay (clock.delay_ns()), and the truth
+records the time it really went out (t_send) next to the scheduled t_mid. Frames are acquired whether or not
 a client is connected, as on the real device: a client that connects late or reconnects sees the
 gap in frame_index. One client at a time; a new connection replaces the old one.
 
@@ -27,6 +29,9 @@ from mocks.clock import DeviceClock
 from mocks.oct.render import Renderer, Surface
 
 SurfaceProvider = Callable[[int], Surface]
+
+# how long after t_mid the surface is taken: the world has committed its state at t_mid by then
+STATE_SETTLED_NS = 2_000_000
 
 _FAULT_KEYS = (
     "drop_next",
@@ -200,8 +205,14 @@ class OCTMock:
             dev_start = dev0 + int(round(k * period_dev))
             t_mid = clock.host_ns(dev_start + int(round(period_dev / 2)))
             t_end = clock.host_ns(dev_start + int(round(period_dev)))
+            # the state at t_mid is asked for once it is history (the world never guesses the
+            # future), and rendered while the rest of the window is acquired, so the send is
+            # not held up by the rendering
+            if not self._sleep_until(t_mid + STATE_SETTLED_NS):
+                return
             surface = self.surface_provider(t_mid)
-            data = self.renderer.render(surface)
+            # rendered and encoded (the payload CRC of ~1 MB takes a while) before the send is due
+            parts = encode_parts(k, dev_start, self.renderer.render(surface))
             self.stats["frames"] += 1
             due = t_end + clock.delay_ns()
             if not self._sleep_until(due):
@@ -213,10 +224,10 @@ class OCTMock:
                     return
             if time.monotonic_ns() - t_end > period_dev:
                 self.stats["late"] += 1
-            self._emit(k, dev_start, t_mid, data)
+            self._emit(k, t_mid, parts)
             k += 1
 
-    def _emit(self, k: int, dev_start: int, t_mid: int, data) -> None:
+    def _emit(self, k: int, t_mid: int, parts: tuple) -> None:
         with self._lock:
             c = self._client
         if c is None:
@@ -225,7 +236,7 @@ class OCTMock:
         if self._take_fault("drop_next") or self._take_fault("drop_indices", k):
             self.stats["dropped"] += 1
             return
-        head, payload, crc = encode_parts(k, dev_start, data)
+        head, payload, crc = parts
         if self._take_fault("corrupt_header"):
             head = bytearray(head)
             head[9] ^= 0xFF  # inside frame_index: only the header CRC can tell

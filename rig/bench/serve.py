@@ -25,12 +25,14 @@ MODELS = ("resnet4d", "cgru-resnet3d")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", choices=MODELS, default="resnet4d")
+    parser.add_argument(
+        "--model", nargs="+", choices=MODELS, default=list(MODELS), help="one or both models"
+    )
     parser.add_argument("--checkpoint", help="a trained checkpoint instead of a random-init model")
     parser.add_argument("--data", help="a recorded experiment file (HDF5) to replay")
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of replay")
     parser.add_argument(
-        "--naive-duration", type=float, default=8.0, help="seconds of replay for the naive one"
+        "--naive-duration", type=float, default=6.0, help="seconds of replay for the naive one"
     )
     parser.add_argument("--rate", type=float, default=60.0, help="volume rate (Hz)")
     parser.add_argument("--device", default="cpu")
@@ -109,9 +111,7 @@ def replay(
     from rig.bus import Publisher, Subscriber, connect, volume_header
     from rig.serve import EstimateService
 
-    # the session's volume publisher should queue no more than the estimator's own bound: with
-    # [bus] hwm = 1000, a lagging subscriber would read volumes up to 16 s old from ZeroMQ's send
-    # queue (no skip logic can see them); here it is serve.rcvhwm, drops show up as gaps
+    # both ends bounded like the service's own subscriber ([serve] rcvhwm); drops show up as gaps
     pub = Publisher("tcp://127.0.0.1:0", hwm=hwm)
     service = EstimateService(
         estimator,
@@ -123,6 +123,7 @@ def replay(
     )
     est_sub = Subscriber(service.pub.endpoint, ["estimate"], hwm=100_000)
     published: dict[int, int] = {}  # frame_index -> t_pub_ns
+    encoded0 = getattr(estimator, "encoded_total", 0)
     got: list[tuple[dict, int]] = []
     try:
         service.start()
@@ -174,6 +175,8 @@ def replay(
         "expected": n - warm,
         "skipped": stats["skipped"],
         "gaps": stats["gaps"] + est_sub.gaps.get("estimate", 0),
+        "encoded_per_estimate": (getattr(estimator, "encoded_total", 0) - encoded0)
+        / max(1, len(got)),
         "latency_ms": lat,
         "compute_ms": compute,
     }
@@ -250,7 +253,7 @@ def trip_latency(trips: int) -> np.ndarray | str:
 # ---------------------------------------------------------------- the report
 
 
-def _build(args, naive: bool):
+def _build(args, name: str | None, naive: bool):
     import torch
 
     from inference import models
@@ -266,7 +269,7 @@ def _build(args, naive: bool):
             args.checkpoint, args.device, bf16=bf16, compile=args.compile
         )
     torch.manual_seed(0)
-    model = models.build(args.model)
+    model = models.build(name)
     if naive:
         return StreamingEstimator(model, device=args.device, bf16=False, fuse=False, reuse=False)
     return StreamingEstimator(model, device=args.device, bf16=bf16, compile=args.compile)
@@ -275,15 +278,41 @@ def _build(args, naive: bool):
 def run(args: argparse.Namespace) -> str:
     import torch
 
-    from inference.runtime import amx_available, flops_per_estimate
-
     if args.threads:
         torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
     volumes = recorded_session(args.data) if args.data else sine_session(rate_hz=args.rate)
     source = f"`{args.data}`" if args.data else "a rendered 0.5 Hz sine indentation (OCT mock)"
-    est = _build(args, naive=False)
-    naive = _build(args, naive=True)
+    names = [None] if args.checkpoint else list(dict.fromkeys(args.model))
+    lines: list[str] = []
+    for name in names:
+        lines += _one_model(args, name, volumes, source)
+        lines.append("")
+    trips = trip_latency(args.trips)
+    lines.append("### Estimate-based stop")
+    lines.append("")
+    if isinstance(trips, str):
+        lines.append(f"Not measured: {trips}.")
+    else:
+        lines.append(
+            f"Estimate publish -> `#24` received by the hexapod mock (Subscriber -> "
+            f"rig.safety.EstimateMonitor -> StopLatch -> Hexapod.stop_now(), in this process; "
+            f"{len(trips)} trips): p50 {_pct(trips, 50):.2f} ms, p99 {_pct(trips, 99):.2f} ms, "
+            f"max {trips.max():.2f} ms."
+        )
+    lines.append(
+        f"\n1-minute load average at the start: {load:.2f} on {os.cpu_count()} cores (the "
+        "machine is shared; tails are scheduling as much as compute)."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def _one_model(args, name: str | None, volumes, source: str) -> list[str]:
+
+    from inference.runtime import amx_available, flops_per_estimate
+
+    est = _build(args, name, naive=False)
+    naive = _build(args, name, naive=True)
     for i, v in enumerate(volumes[: est.history]):
         est.push(v, i, 0)
         naive.push(v, i, 0)
@@ -296,7 +325,6 @@ def run(args: argparse.Namespace) -> str:
     fast = replay(est, volumes, args.duration, args.rate, args.hwm)
     est.reset()
     ref = replay(naive, volumes, args.naive_duration, args.rate, args.hwm)
-    trips = trip_latency(args.trips)
 
     def row(name: str, r: dict, duration: float) -> str:
         lat, comp = r["latency_ms"], r["compute_ms"]
@@ -308,9 +336,14 @@ def run(args: argparse.Namespace) -> str:
 
     d = est.describe()
     comp50 = _pct(fast["compute_ms"], 50)
-    per_push_ms = (est.preprocess_ns + est.encode_ns) / 1e6
-    achieved = flops["estimate"] / (comp50 / 1e3)
+    push_ms = est.preprocess_ns / 1e6
+    # an estimate's work: the network on the window plus the per-frame layers of the frames it
+    # encoded (those pushed since the last estimate, at most a window)
+    per_estimate = flops["estimate"] + flops["push"] * fast["encoded_per_estimate"]
+    achieved = per_estimate / (comp50 / 1e3)
     lines = [
+        f"### {d['model']}",
+        "",
         f"Model **{d['model']}** ({'checkpoint' if args.checkpoint else 'random init'}), "
         f"p = {d['p']}, f = {d['f']}, device {d['device']}, bf16 {d['bf16']} "
         f"(AMX: {amx_available()}), channels-last {d['channels_last']}, BN folded {d['fused']}, "
@@ -325,8 +358,9 @@ def run(args: argparse.Namespace) -> str:
         row("naive: eager fp32 forward of the window", ref, args.naive_duration),
         "",
         f"Latency: volume publish -> estimate received by the benchmark's subscriber. Compute: "
-        f"the service's `estimate()` call. Per-volume work in `push()` (preprocessing + cached "
-        f"per-frame layers): {per_push_ms:.2f} ms (last volume).",
+        f"the service's `estimate()` call, which runs the cached per-frame layers of the frames "
+        f"pushed since the last estimate (batched) and the rest of the network. `push()` "
+        f"(preprocessing only): {push_ms:.2f} ms (last volume).",
         "",
         f"- Speed-up of one estimate over the naive forward (compute p50): "
         f"**{_pct(ref['compute_ms'], 50) / comp50:.1f}x**; estimates/s "
@@ -336,12 +370,13 @@ def run(args: argparse.Namespace) -> str:
         f"forward of the window is {flops['window_forward'] / 1e9:.3f} GFLOP.",
         f"- bf16 matmul peak of this CPU, measured in this run (2048^3, {os.cpu_count()} "
         f"threads): {peak / 1e9:.0f} GFLOP/s; the estimator reaches {achieved / 1e9:.0f} "
-        f"GFLOP/s = **{100 * achieved / peak:.1f} % of peak** (estimate FLOPs / compute p50).",
+        f"GFLOP/s = **{100 * achieved / peak:.1f} % of peak** (the FLOPs of an estimate with "
+        f"its {fast['encoded_per_estimate']:.2f} newly encoded frames on average / compute p50).",
         f"- Warm-up: first 3 estimates took {warm_s:.2f} s"
         + (" (including torch.compile)." if args.compile else "."),
     ]
     lat99, comp_ref = _pct(fast["latency_ms"], 99), _pct(fast["compute_ms"], 50)
-    if args.model == "resnet4d" and not args.checkpoint:
+    if d["model"] == "resnet4d":
         ok = lat99 <= 1000 / 60 and fast["skipped"] == 0 and fast["gaps"] == 0
         lines.append(
             f"- Budget (ResNet4D, p99 <= 16.7 ms at 60 Hz, no skips): "
@@ -355,17 +390,4 @@ def run(args: argparse.Namespace) -> str:
             f"{fast['rate_hz']:.1f} estimates/s of the newest window, {fast['skipped']} volumes "
             f"skipped."
         )
-    if isinstance(trips, str):
-        lines.append(f"- Estimate-based stop: {trips}.")
-    else:
-        lines.append(
-            f"- Estimate-based stop, estimate publish -> `#24` received by the hexapod mock "
-            f"(Subscriber -> rig.safety.EstimateMonitor -> StopLatch -> Hexapod.stop_now(); "
-            f"{len(trips)} trips): p50 {_pct(trips, 50):.2f} ms, p99 {_pct(trips, 99):.2f} ms, "
-            f"max {trips.max():.2f} ms."
-        )
-    lines.append(
-        f"\n1-minute load average at the start: {load:.2f} on {os.cpu_count()} cores (the "
-        "machine is shared; tails are scheduling as much as compute)."
-    )
-    return "\n".join(lines) + "\n"
+    return lines

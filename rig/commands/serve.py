@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -29,7 +30,10 @@ def load_estimator(checkpoint: str, device: str):
         raise EstimatorUnavailable(
             f"the streaming estimator is not available (inference.runtime.StreamingEstimator: {e})"
         ) from None
-    return StreamingEstimator.from_checkpoint(checkpoint, device)
+    # One core stays free on CPU: with torch on every core ZeroMQ's I/O thread starves and the
+    # service reads volumes that are hundreds of ms old (measured in `rig bench serve`).
+    threads = max(1, (os.cpu_count() or 2) - 1) if device == "cpu" else None
+    return StreamingEstimator.from_checkpoint(checkpoint, device, threads=threads)
 
 
 def run(args: argparse.Namespace) -> int:
