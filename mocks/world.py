@@ -346,8 +346,11 @@ class World:
         t_ns = int(t_ns)
         with self._lock:
             if self._thread is not None:  # running on the host clock: the future is not known
-                t_ns = min(t_ns, time.monotonic_ns())
-            self.advance_to(t_ns)
+                now = time.monotonic_ns()
+                t_ns = min(t_ns, now)
+                self.advance_to(now)  # all of the past, so t_ns is interpolated where it can be
+            else:
+                self.advance_to(t_ns)
             if self._t is None:  # before the world began: the first state
                 self.advance_to(self._t0)
                 return self._hist[0].copy()

@@ -140,6 +140,7 @@ RULES: dict[str, Rule] = {
     "session.orientation_jitter_deg": non_negative(20),
     "session.roi_jitter_mm": non_negative(5),
     "session.retract_mm": positive(50),
+    "session.estimate_wait_s": positive(600),
     "safety.force_limit_n": positive(36),
     "safety.estimate_limit_n": positive(36),
     "safety.predict_limit_n": positive(36),
@@ -189,6 +190,13 @@ def _cross_checks(cfg: Mapping[str, Any]) -> None:
             "session.sine_freq_min_hz",
             s["sine_freq_min_hz"],
             f"must be <= session.sine_freq_max_hz = {s['sine_freq_max_hz']}",
+        )
+    if not s["force_sensor"] and not cfg["safety"]["estimate_stop"]:
+        raise ConfigError(
+            "session.force_sensor",
+            False,
+            "a session without a force sensor is protected by estimates alone: it needs "
+            "safety.estimate_stop = true (and an estimator, rig session --estimate ckpt.pt)",
         )
 
 

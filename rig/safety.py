@@ -28,6 +28,7 @@ STALE_WRENCH = "stale wrench stream"
 STALE_VOLUME = "stale volume stream"
 STALE_ESTIMATE = "stale estimate stream"
 HEXAPOD_ERROR = "hexapod error"
+ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE)
 OPERATOR = "operator"
 
 
@@ -313,8 +314,15 @@ class Watchdog:
 
 
 class EstimateMonitor:
-    """Estimate-based stops: estimated (horizon 0) or predicted (horizon > 0) force over its limit,
-    and a stale estimate stream (through a Watchdog). Disabled monitors only count."""
+    """Estimate-based stops, fed from the bus's `estimate` topic (a listener thread).
+
+    `enabled`: an estimated (horizon 0) or predicted (horizon > 0) force over its limit trips the
+    latch; a disabled monitor only counts. `stale_stop` (default: `enabled`): a stale estimate
+    stream trips too, through the Watchdog (watched from the first estimate on). `downstream(header,
+    t_recv_ns)` runs after the check (recording), so it never delays the stop. `suspended` holds
+    the limit checks off (the operator's retraction after a cleared stop, which relieves the force
+    the estimator still sees); the stale-stream check stays on.
+    """
 
     def __init__(
         self,
@@ -325,33 +333,69 @@ class EstimateMonitor:
         watchdog: Watchdog | None = None,
         period_s: float = 1 / 60,
         stale_periods: int = 12,
+        stale_stop: bool | None = None,
+        downstream: Callable[[dict, int], Any] | None = None,
     ):
+        for name, v in (
+            ("estimate_limit_n", estimate_limit_n),
+            ("predict_limit_n", predict_limit_n),
+        ):
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} = {v!r} N: must be a finite number > 0")
         self.latch = latch
         self.estimate_limit_n = float(estimate_limit_n)
         self.predict_limit_n = float(predict_limit_n)
         self.enabled = enabled
+        self.stale_stop = enabled if stale_stop is None else bool(stale_stop)
+        self.downstream = downstream
+        self.suspended = False
         self.estimates = 0
+        self.processed = 0  # estimates fully handled, downstream included
         self.over_limit = 0
+        self.errors = 0
+        self.last_error: Exception | None = None
+        self.last: dict | None = None
+        self.first = threading.Event()  # set by the first estimate
         self._seen = None
-        if watchdog is not None:
+        if watchdog is not None and self.stale_stop:
             self._seen = watchdog.watch("estimate", STALE_ESTIMATE, period_s, stale_periods)
-            if enabled:
-                watchdog.arm("estimate")
+            watchdog.arm("estimate")
 
-    def on_estimate(self, header: dict) -> None:
+    def on_estimate(self, header: dict, t_recv_ns: int | None = None) -> None:
+        t_recv = time.monotonic_ns() if t_recv_ns is None else int(t_recv_ns)
         self.estimates += 1
-        if self._seen is not None:
-            self._seen()
-        force = float(header["force"])
-        horizon = int(header.get("horizon", 0))
-        limit = self.predict_limit_n if horizon > 0 else self.estimate_limit_n
-        if force > limit:
-            self.over_limit += 1
-            if self.enabled and not self.latch.is_set():
-                cause = PREDICT_LIMIT if horizon > 0 else ESTIMATE_LIMIT
-                self.latch.trip(
-                    cause,
-                    f"{'predicted' if horizon > 0 else 'estimated'} force {force:.4f} N > limit "
-                    f"{limit:.4f} N at frame_index {header.get('frame_index')} "
-                    f"(horizon {horizon}, model {header.get('model', '?')})",
-                )
+        try:
+            if self._seen is not None:
+                self._seen(t_recv)
+            force = float(header["force"])
+            horizon = int(header.get("horizon", 0))
+            limit = self.predict_limit_n if horizon > 0 else self.estimate_limit_n
+            if not math.isfinite(force) or force > limit:
+                self.over_limit += 1
+                if self.enabled and not self.suspended and not self.latch.is_set():
+                    cause = PREDICT_LIMIT if horizon > 0 else ESTIMATE_LIMIT
+                    self.latch.trip(
+                        cause,
+                        f"{'predicted' if horizon > 0 else 'estimated'} force {force:.4f} N > "
+                        f"limit {limit:.4f} N at frame_index {header.get('frame_index')} "
+                        f"(horizon {horizon}, model {header.get('model', '?')})",
+                        t_recv,
+                    )
+            self.last = header
+            self.first.set()
+            if self.downstream is not None:
+                self.downstream(header, t_recv)
+        except Exception as e:  # a malformed estimate must not kill the listener thread
+            self.errors += 1
+            self.last_error = e
+        finally:
+            self.processed += 1
+
+    def wait_processed(self, count: int, timeout: float) -> bool:
+        """Wait until `count` estimates have been fully handled (e.g. the one that tripped)."""
+        deadline = time.monotonic() + timeout
+        while self.processed < count:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True

@@ -19,6 +19,7 @@ import datetime as _dt
 import json
 import math
 import os
+import re
 import select
 import signal
 import subprocess
@@ -64,6 +65,9 @@ class SessionOptions:
     overrides: dict | None = None  # config overrides (tests)
     clear_stops_as: str | None = None  # an operator who clears every latch in advance
     mock_args: list[str] = field(default_factory=list)  # extra `rig mock` arguments
+    estimate: Path | None = None  # checkpoint: run `rig serve` beside the session
+    estimate_device: str = "cpu"
+    no_sensor: bool = False  # session.force_sensor = false: estimates alone protect the tissue
 
 
 @dataclass
@@ -74,6 +78,7 @@ class ExperimentResult:
     volumes: int = 0
     wrenches: int = 0
     poses: int = 0
+    estimates: int = 0
     drops: int = 0
     gaps: int = 0
     peak_n: float = 0.0
@@ -137,6 +142,14 @@ class _HexapodTap:
                 t[i] = axes[ax]
         self.target = t
 
+    def set_velocity(self, v: float, settle_s: float = 2.0) -> None:
+        """VLS once the platform is at rest (the controller refuses it while moving): a move
+        that has just ended may still be settling onto its target for a few servo cycles."""
+        deadline = time.monotonic() + settle_s
+        while self._hx.is_moving() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        self._hx.set_velocity(v)
+
     def position(self) -> Any:
         a = time.monotonic_ns()
         p = self._hx.position()
@@ -190,6 +203,8 @@ class Session:
         on_experiment_start: Callable[[Session, ExperimentPlan], Any] | None = None,
         software_version: str | None = None,
         listen_bus: bool = False,
+        require_estimates: bool | None = None,
+        estimator_info: dict | None = None,
     ):
         self.cfg = cfg
         self.plans = plans
@@ -201,6 +216,23 @@ class Session:
         self.clear_stops_as = clear_stops_as
         self.on_experiment_start = on_experiment_start
         self.listen_bus = listen_bus
+        s = cfg["safety"]
+        self.has_sensor = bool(cfg["session"]["force_sensor"])
+        # an estimator is expected: limits trip on its estimates, and nothing moves before the first
+        self.require_estimates = (
+            bool(s["estimate_stop"]) if require_estimates is None else bool(require_estimates)
+        )
+        self.estimator_info = dict(estimator_info or {})
+        if self.require_estimates and not listen_bus:
+            raise SessionError(
+                "estimates are required (safety.estimate_stop or --estimate) but the session "
+                "does not listen on the bus for them (listen_bus=False)"
+            )
+        if not self.has_sensor and not s["estimate_stop"]:
+            raise SessionError(
+                "session.force_sensor = false needs safety.estimate_stop = true: without a force "
+                "sensor, estimates are the only protection"
+            )
         if software_version is None:
             import rig
 
@@ -231,6 +263,7 @@ class Session:
         self._drainer: threading.Thread | None = None
         self._bus_thread: threading.Thread | None = None
         self.estimates: safety.EstimateMonitor | None = None
+        self.chain: Any = None
         self.contact_pose: np.ndarray | None = None
         self._surface_found = False
         self.reference_tip: np.ndarray | None = None
@@ -343,26 +376,37 @@ class Session:
         s = cfg["safety"]
         self.watchdog = Watchdog(self.latch)
         self.watchdog.watch(
-            "wrench", safety.STALE_WRENCH, 1 / cfg["ftsensor"]["rate_hz"], s["wrench_stale_periods"]
-        )
-        self.watchdog.watch(
             "volume", safety.STALE_VOLUME, 1 / cfg["oct"]["rate_hz"], s["volume_stale_periods"]
         )
-        self.chain = transform.ForceChain.from_tool(cfg["tool"])
-        self.monitor = ForceLimitMonitor(
-            self.latch,
-            s["force_limit_n"],
-            self.chain,
-            downstream=self._on_wrench_processed,
-            on_wrench=lambda t: self.watchdog.seen("wrench", t),
-        )
-        self.monitor.armed = True
-        ft = cfg["ftsensor"]
-        where = f"{ft['host']}:{ft['udp_port']}" if ft["transport"] == "udp" else ft["can_channel"]
-        self.say(f"force sensor: connecting to {where} ({ft['transport']})")
-        self.sensor = ForceSensor.from_config(ft.to_dict() if hasattr(ft, "to_dict") else ft)
-        self.sensor.add_listener(self.monitor)
-        self.sensor.start()
+        if self.has_sensor:
+            self.watchdog.watch(
+                "wrench",
+                safety.STALE_WRENCH,
+                1 / cfg["ftsensor"]["rate_hz"],
+                s["wrench_stale_periods"],
+            )
+            self.chain = transform.ForceChain.from_tool(cfg["tool"])
+            self.monitor = ForceLimitMonitor(
+                self.latch,
+                s["force_limit_n"],
+                self.chain,
+                downstream=self._on_wrench_processed,
+                on_wrench=lambda t: self.watchdog.seen("wrench", t),
+            )
+            self.monitor.armed = True
+            ft = cfg["ftsensor"]
+            where = (
+                f"{ft['host']}:{ft['udp_port']}" if ft["transport"] == "udp" else ft["can_channel"]
+            )
+            self.say(f"force sensor: connecting to {where} ({ft['transport']})")
+            self.sensor = ForceSensor.from_config(ft.to_dict() if hasattr(ft, "to_dict") else ft)
+            self.sensor.add_listener(self.monitor)
+            self.sensor.start()
+        else:
+            self.say(
+                "force sensor: none (session.force_sensor = false): no wrench stream, no labels; "
+                "protected by the estimator alone"
+            )
         self.say(f"oct: connecting to {cfg['oct']['url']}")
         self.grabber = grabber_from_config(cfg["oct"])
         self.grabber.add_listener(self._on_volume)
@@ -375,10 +419,12 @@ class Session:
             self.latch,
             s["estimate_limit_n"],
             s["predict_limit_n"],
-            enabled=s["estimate_stop"],
-            watchdog=self.watchdog if s["estimate_stop"] else None,
+            enabled=s["estimate_stop"] or self.require_estimates,
+            watchdog=self.watchdog,
             period_s=1 / cfg["oct"]["rate_hz"],
             stale_periods=s["estimate_stale_periods"],
+            stale_stop=s["estimate_stop"],
+            downstream=self._on_estimate,
         )
         if self.listen_bus:
             self._start_bus_listener()
@@ -387,8 +433,35 @@ class Session:
             json.dumps({k: s[k] for k in ("force_limit_n", "estimate_limit_n", "predict_limit_n")}),
         )
         self._wait_streams(5.0)
+        if self.require_estimates:
+            self._wait_estimates(float(cfg["session"]["estimate_wait_s"]))
         self.watchdog.arm()
         self.watchdog.start()
+
+    def _on_estimate(self, header: dict, t_recv_ns: int) -> None:
+        rec = self.recorder
+        if rec is not None:
+            rec.put_estimate(header, t_recv_ns)
+
+    def _wait_estimates(self, timeout_s: float) -> None:
+        """Nothing moves under estimate-based protection before the estimator is streaming."""
+        ep = self.cfg["bus"]["estimate_endpoint"]
+        self.say(f"estimator: waiting for the first estimate on {ep}")
+        if not self.estimates.first.wait(timeout_s):
+            raise DeviceLost(
+                f"estimator: no estimate on {ep} within session.estimate_wait_s = {timeout_s:g} s "
+                f"(estimates are required: safety.estimate_stop or --estimate)"
+            )
+        h = self.estimates.last or {}
+        self.estimator_info.setdefault("model", h.get("model"))
+        self.estimator_info.setdefault("horizon", h.get("horizon"))
+        self.estimator_info.setdefault("endpoint", ep)
+        s = self.cfg["safety"]
+        self.say(
+            f"estimator: {h.get('model')} (horizon {h.get('horizon')}) streaming; limits "
+            f"estimate {s['estimate_limit_n']:g} N, predicted {s['predict_limit_n']:g} N"
+            + ("; stale stream stops" if s["estimate_stop"] else "")
+        )
 
     def _start_bus_listener(self) -> None:
         """Operator stops (`event` kind "stop") and estimates from the estimator's endpoint."""
@@ -409,7 +482,7 @@ class Session:
                         continue
                     h = msg.header
                     if msg.topic == "estimate":
-                        self.estimates.on_estimate(h)
+                        self.estimates.on_estimate(h, time.monotonic_ns())
                     elif h.get("kind") == "stop" and h.get("src") != own:
                         self.latch.trip(safety.OPERATOR, f"bus event: {h.get('detail', '')}")
             finally:
@@ -428,12 +501,13 @@ class Session:
 
     def _wait_streams(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
+        need_wr = 10 if self.has_sensor else -1
         while time.monotonic() < deadline:
-            if self._wr_rate.count > 10 and self._vol_rate.count > 2:
+            if self._wr_rate.count > need_wr and self._vol_rate.count > 2:
                 return
             time.sleep(0.02)
         missing = []
-        if self._wr_rate.count <= 10:
+        if self._wr_rate.count <= need_wr:
             missing.append(f"force sensor ({self._wr_rate.count} wrench records)")
         if self._vol_rate.count <= 2:
             missing.append(f"OCT ({self._vol_rate.count} volumes)")
@@ -469,8 +543,10 @@ class Session:
         self.reference_tip = self.geometry.tip(start)  # expected contact, untilted
         self.say(f"hexapod: moving {s['approach_height_mm']} mm above the expected surface")
 
-    def tare(self, pose: Sequence[float]) -> np.ndarray:
+    def tare(self, pose: Sequence[float]) -> np.ndarray | None:
         """Bias out of contact: mean raw SI wrench minus the tool gravity at this pose."""
+        if not self.has_sensor:
+            return None
         n = int(self.cfg["ftsensor"]["bias_samples"])
         self._raw_done.clear()
         self._raw_need = n
@@ -487,6 +563,8 @@ class Session:
         s = self.cfg["session"]
         hx = self.hexapod
         direction = self.geometry.needle_world(orientation)
+        if not self.has_sensor:
+            return self._contact_at_surface(above, direction)
         end = above.copy()
         end[:3] += s["max_approach_mm"] * direction
         self._recent.clear()
@@ -520,6 +598,23 @@ class Session:
             if self.latch is None or not self.latch.is_set():
                 hx.set_velocity(self.cfg["hexapod"]["max_velocity"])
         return contact
+
+    def _contact_at_surface(self, above: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """No sensor, no search by force: the tip goes, slowly, to the configured surface."""
+        s = self.cfg["session"]
+        contact = above.copy()
+        contact[:3] += s["approach_height_mm"] * direction
+        self.hexapod.set_velocity(s["approach_speed"])
+        try:
+            self._move_and_wait(contact, s["approach_height_mm"] / s["approach_speed"] + 10.0)
+        finally:
+            if self.latch is None or not self.latch.is_set():
+                self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
+        self._publish_event(
+            "contact",
+            f"no force sensor: contact taken at session.surface_z_mm = {s['surface_z_mm']:g} mm",
+        )
+        return np.asarray(tuple(self.hexapod.position()), float)
 
     # ------------------------------------------------------------------ one experiment
     def _trajectory(self, plan: ExperimentPlan, start: np.ndarray):
@@ -582,6 +677,7 @@ class Session:
         meta = {
             "plan": plan.to_dict(),
             "contact_pose": contact.tolist(),
+            "contact": "force threshold" if self.has_sensor else "configured surface (no sensor)",
             **json.loads(traj.to_json()),
         }
         r = cfg["recorder"]
@@ -596,6 +692,7 @@ class Session:
             flush_interval_s=r["flush_interval_s"],
             volume_shape=tuple(cfg["oct"]["shape"]),
             created_utc=_dt.datetime.now(_dt.UTC).isoformat(),
+            estimator_json=self.estimator_info or None,
         )
         rec = Recorder(
             writer,
@@ -603,7 +700,8 @@ class Session:
             queue_size=r["queue_size"],
         )
         rec.start()
-        self.monitor.reset_peak()
+        if self.monitor is not None:
+            self.monitor.reset_peak()
         self.recorder = rec
         result = ExperimentResult(plan.index, path, "recording", plan=plan)
         rec.put_event(time.monotonic_ns(), "start", f"experiment {plan.index}: {plan.kind}")
@@ -659,6 +757,9 @@ class Session:
         trip = self.latch.tripped
         if self.monitor is not None and trip is not None and trip.cause == safety.FORCE_LIMIT:
             self.monitor.wait_processed(self.monitor.samples + 1, 0.5)
+        est = self.estimates
+        if est is not None and trip is not None and trip.cause in safety.ESTIMATE_CAUSES:
+            est.wait_processed(est.estimates, 0.5)  # the estimate that tripped is recorded
 
     def _device_failure(self, error: BaseException) -> str:
         from drivers.hexapod.client import GcsError, HexapodConnectionLost
@@ -715,6 +816,7 @@ class Session:
         result.volumes = int(counters["volume"]["written"])
         result.wrenches = int(counters["wrench"]["written"])
         result.poses = int(counters["pose"]["written"])
+        result.estimates = int(counters.get("estimate", {}).get("written", 0))
         result.drops = sum(int(counters[s]["dropped"]) for s in ("volume", "wrench", "pose"))
         result.gaps = sum(int(counters[s]["gaps"]) for s in ("volume", "wrench"))
 
@@ -733,7 +835,23 @@ class Session:
         pos = np.asarray(tuple(self.hexapod.position()), float)
         up = -self.geometry.needle_world(pos[3:])
         pos[:3] += self.cfg["session"]["retract_mm"] * up
-        self._move_and_wait(pos)
+        with self._estimate_limits_resting():
+            self._move_and_wait(pos)
+
+    @contextlib.contextmanager
+    def _estimate_limits_resting(self):
+        """Backing out relieves the force the estimator still sees in its (lagging) volumes: its
+        limit checks rest from the operator's clear to the end of the retraction; the stale
+        stream check and the measured force limit do not."""
+        est = self.estimates
+        before = est.suspended if est is not None else False
+        if est is not None:
+            est.suspended = True
+        try:
+            yield
+        finally:
+            if est is not None:
+                est.suspended = before
 
     def _handle_trip(self) -> bool:
         """After a stop: True to go on (the operator cleared the latch), False to end."""
@@ -751,9 +869,15 @@ class Session:
         if operator is None:
             self.say("The stop latch stays set: the hexapod stays where it stopped.")
             return False
-        self.latch.clear(operator)
-        self.say(f"latch cleared by {operator}; retracting")
-        self.retract()
+        with self._estimate_limits_resting():
+            self.latch.clear(operator)
+            self.say(f"latch cleared by {operator}; retracting")
+            # the clear acknowledges the controller's error 10 of our own #24s (trip and repeat):
+            # read it here, so no later command of the retraction reports it as a new fault
+            code = self.hexapod.error()
+            if code not in (0, 10):
+                raise SessionError(f"hexapod: error {code} pending after the stop; not retracting")
+            self.retract()
         return True
 
     # ------------------------------------------------------------------ the whole run
@@ -928,6 +1052,103 @@ class MockChild:
         return p.returncode
 
 
+# --- the estimator in a child process ------------------------------------------------------------
+
+
+def _parent_death_signal() -> Callable[[], Any] | None:
+    """Linux: a preexec hook that has the child sent SIGTERM when the session dies (even by
+    kill -9). libc is loaded here, in the parent: between fork and exec the hook only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class EstimatorChild:
+    """`python -m rig.cli serve` beside the session: volumes from `bus_in`, estimates on its own
+    endpoint (`bus_out`; port 0 binds an ephemeral one, read back from its start line).
+
+    Its own process, so the estimator's compute never takes the GIL from the receive threads
+    that carry the measured-force stop. stderr is read by a thread (the status lines), the last
+    lines are kept for the error message.
+    """
+
+    START = re.compile(r"estimates on (\S+)\s*$")
+
+    def __init__(
+        self,
+        checkpoint: Path,
+        bus_in: str,
+        bus_out: str,
+        config_path: Path | None = None,
+        device: str = "cpu",
+    ):
+        cmd = [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(checkpoint),
+               "--bus-in", bus_in, "--bus-out", bus_out, "--device", device]  # fmt: skip
+        if config_path is not None:
+            cmd += ["--config", str(config_path)]
+        self.cmd = cmd
+        self.proc: subprocess.Popen | None = None
+        self.endpoint: str | None = None
+        self.lines: deque[str] = deque(maxlen=40)
+        self._started = threading.Event()
+        self._reader: threading.Thread | None = None
+
+    def start(self, timeout_s: float = 60.0) -> str:
+        """Start it and wait for its start line; returns the endpoint it publishes on."""
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            preexec_fn=_parent_death_signal(),
+        )
+        self._reader = threading.Thread(target=self._read, name="serve-stderr", daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + timeout_s
+        while not self._started.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self._reader.join(1.0)
+                why = (
+                    "exited" if self.proc.poll() is not None else f"no start line in {timeout_s} s"
+                )
+                tail = " | ".join(self.lines) or "(no output)"
+                self.close()
+                raise SessionError(f"the estimator ({' '.join(self.cmd)}) {why}: {tail}")
+        return self.endpoint
+
+    def _read(self) -> None:
+        for raw in self.proc.stderr:
+            line = raw.decode(errors="replace").rstrip()
+            self.lines.append(line)
+            m = self.START.search(line)
+            if m and not self._started.is_set():
+                self.endpoint = m.group(1)
+                self._started.set()
+
+    def close(self, timeout_s: float = 10.0) -> int | None:
+        p, self.proc = self.proc, None
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)  # rig serve prints its final stats and exits 0
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        if self._reader is not None:
+            self._reader.join(2.0)
+        with contextlib.suppress(Exception):
+            p.stderr.close()
+        return p.returncode
+
+
 # --- progress and summary (rich) --------------------------------------------------------------------
 
 
@@ -964,7 +1185,10 @@ def summary_table(results: Sequence[ExperimentResult], limit_n: float):
     from rich.table import Table
 
     t = Table(title="session summary")
-    for col in ("exp", "file", "volumes", "wrench", "drops", "gaps", "peak N", "status"):
+    estimated = any(r.estimates for r in results)
+    cols = ("exp", "file", "volumes", "wrench", *(("estimates",) if estimated else ()), "drops",
+            "gaps", "peak N", "status")  # fmt: skip
+    for col in cols:
         t.add_column(col, justify="right" if col not in ("file", "status") else "left")
     for r in results:
         style = (
@@ -977,6 +1201,7 @@ def summary_table(results: Sequence[ExperimentResult], limit_n: float):
             r.path.name if r.path else "-",
             str(r.volumes),
             str(r.wrenches),
+            *((str(r.estimates),) if estimated else ()),
             str(r.drops),
             str(r.gaps),
             f"{r.peak_n:.3f}",
@@ -1002,7 +1227,20 @@ def load_config(opts: SessionOptions):
         overrides.setdefault(section, {}).update(values)
     if opts.force_limit_n is not None:
         overrides.setdefault("safety", {})["force_limit_n"] = float(opts.force_limit_n)
-    return load(opts.config_path, overrides or None)
+    if opts.no_sensor:
+        overrides.setdefault("session", {})["force_sensor"] = False
+    cfg = load(opts.config_path, overrides or None)
+    if not cfg["session"]["force_sensor"] and opts.estimate is None:
+        from rig.config import ConfigError
+
+        raise ConfigError(
+            "session.force_sensor",
+            False,
+            "a session without a force sensor needs its estimator: rig session --estimate ckpt.pt",
+        )
+    if opts.estimate is not None and not Path(opts.estimate).is_file():
+        raise ValueError(f"--estimate {str(opts.estimate)!r}: no such checkpoint file")
+    return cfg
 
 
 def make_plans(cfg: Any, opts: SessionOptions) -> list[ExperimentPlan]:
@@ -1060,6 +1298,7 @@ def run_session(opts: SessionOptions) -> int:
     session_id = opts.session_id or session_id_now()
     out_dir = Path(opts.out) / session_id
     mock: MockChild | None = None
+    estimator: EstimatorChild | None = None
     publisher = None
     display = None
     results: list[ExperimentResult] = []
@@ -1081,7 +1320,21 @@ def run_session(opts: SessionOptions) -> int:
             publisher = bus.Publisher.from_config(cfg["bus"])
             console.print(f"bus: publishing volume, wrench, pose, event on {publisher.endpoint}")
         except bus.BusError as e:
+            if opts.estimate is not None:  # the estimator lives on the volume stream
+                raise SessionError(f"bus: cannot publish volumes for the estimator: {e}") from e
             console.print(f"bus: not publishing ({e})", markup=False)
+        if opts.estimate is not None:
+            estimator = EstimatorChild(
+                Path(opts.estimate),
+                publisher.endpoint,
+                cfg["bus"]["estimate_endpoint"],
+                opts.config_path,
+                opts.estimate_device,
+            )
+            console.print(f"estimator: starting rig serve --checkpoint {opts.estimate}")
+            ep = estimator.start(cfg["session"]["estimate_wait_s"])
+            cfg = cfg.replace(bus={"estimate_endpoint": ep})
+            console.print(f"estimator: publishing estimate on {ep}", markup=False)
         if opts.display and publisher is not None:
             from rig.display import DisplayServer
 
@@ -1119,6 +1372,8 @@ def run_session(opts: SessionOptions) -> int:
             publisher=publisher,
             clear_stops_as=clear_as,
             listen_bus=True,
+            require_estimates=bool(cfg["safety"]["estimate_stop"] or opts.estimate is not None),
+            estimator_info={"checkpoint": str(opts.estimate)} if opts.estimate else None,
         )
         limit = cfg["safety"]["force_limit_n"]
 
@@ -1140,13 +1395,15 @@ def run_session(opts: SessionOptions) -> int:
         if display is not None:
             with contextlib.suppress(Exception):
                 display.close()
+        if estimator is not None:
+            estimator.close()
         if publisher is not None:
             publisher.close()
         if mock is not None:
             mock.close()
     if results:
         console.print(summary_table(results, cfg["safety"]["force_limit_n"]))
-    _report_limit(console, results, cfg["safety"]["force_limit_n"])
+    _report_limit(console, results, cfg["safety"]["force_limit_n"], cfg["session"]["force_sensor"])
     files = [r.path for r in results if r.path is not None]
     if files:
         console.print(f"experiment files: {out_dir}/ ({', '.join(p.name for p in files)})")
@@ -1167,9 +1424,20 @@ def run_session(opts: SessionOptions) -> int:
     return 0
 
 
-def _report_limit(console: Any, results: Sequence[ExperimentResult], limit: float) -> None:
+def _report_limit(
+    console: Any, results: Sequence[ExperimentResult], limit: float, sensor: bool = True
+) -> None:
+    for r in results:
+        if r.trip is not None and r.trip.cause in safety.ESTIMATE_CAUSES:
+            console.print(
+                f"estimate-based stop in experiment {r.index:03d}: {r.trip.cause}: "
+                f"{r.trip.detail}; #24 sent, trajectory aborted, event and status recorded",
+                markup=False,
+            )
     stops = [r for r in results if r.status == f"stopped: {safety.FORCE_LIMIT}"]
-    if stops:
+    if not sensor:
+        console.print("no force sensor: the session was protected by the estimator alone")
+    elif stops:
         for r in stops:
             detail = r.trip.detail if r.trip else ""
             console.print(

@@ -332,3 +332,26 @@ def test_the_mock_takes_the_surface_at_mid_acquisition_only_once_that_time_has_p
     assert len(asked) >= 20
     assert all(now >= t for t, now in asked)  # never a guess of the future
     assert mids <= {t for t, _ in asked}  # each sent frame shows the state at its own t_mid
+
+
+def test_send_time_line_follows_the_few_on_time_frames_when_most_arrive_late():
+    """A starved sender or receiver makes most frames late; the line stays on the on-time ones."""
+    from drivers.oct.stream import SendTimeFit
+
+    rng = np.random.default_rng(5)
+    period = 16_666_667
+    fit = SendTimeFit(gate_ns=period // 2)
+    scale = 1 - 100e-6
+    errors = []
+    for k in range(900):
+        t_dev = 7 * 10**12 + k * period
+        t_send = int(3 * 10**9 + (t_dev - 7 * 10**12) * scale)
+        late = int(rng.exponential(2e6))  # a busy process: ms of lateness, rarely almost none
+        t_ns = fit.update(t_dev, t_send + late)
+        if k >= 300:
+            errors.append(t_ns - t_send)
+    errors = np.array(errors)
+    # within 0.1 ms of the send (a quantile of the residuals would sit ~0.05 ms up, its mean 2 ms)
+    assert np.all(errors >= -30_000) and np.all(errors < 100_000), (errors.min(), errors.max())
+    assert abs(np.mean(errors)) < 30_000
+    assert fit.rate == pytest.approx(scale, abs=5e-6)

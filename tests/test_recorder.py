@@ -42,10 +42,17 @@ SCHEMA = {
     "label/force": ("float32", (0,)),
     "label/force_vector": ("float32", (0, 3)),
     "label/valid": ("bool", (0,)),
+    "estimate/seq": ("int64", (0,)),
+    "estimate/t_ns": ("int64", (0,)),
+    "estimate/frame_index": ("int64", (0,)),
+    "estimate/horizon": ("int32", (0,)),
+    "estimate/force": ("float32", (0,)),
+    "estimate/latency_ns": ("int64", (0,)),
+    "estimate/t_recv_ns": ("int64", (0,)),
 }
 ROOT_ATTRS = {
     "schema", "created_utc", "session_id", "experiment_index", "software_version",
-    "rig_config", "trajectory", "status", "counters",
+    "rig_config", "trajectory", "status", "counters", "estimator",
 }  # fmt: skip
 
 
@@ -73,6 +80,8 @@ def test_a_new_file_holds_every_schema_1_dataset_before_any_append(path, compres
             assert vol_ds.compression == (None if compression == "none" else compression)
             assert found["force/tip"].attrs["units"] == "N"
             assert found["hexapod/t_ns"].attrs["units"] == "ns"
+            assert found["estimate/force"].attrs["units"] == "N"
+            assert found["estimate/latency_ns"].attrs["units"] == "ns"
             assert ROOT_ATTRS <= set(f.attrs)
             assert int(f.attrs["schema"]) == 1
             assert f.attrs["status"] == "recording"
@@ -196,6 +205,44 @@ def test_sequence_gaps_are_counted_and_recorded_as_events(path):
     with open_experiment(path) as e:
         gaps = [d for _, k, d in e.events if k == "gap"]
         assert "wrench: 3 missing after 2" in gaps and "volume: 1 missing after 1" in gaps
+
+
+def _estimate(seq: int, frame: int, force: float) -> dict:
+    return {"seq": seq, "t_ns": frame * 16 * MS, "frame_index": frame, "horizon": 2,
+            "force": force, "latency_ns": 3 * MS, "model": "m", "skipped": 0}  # fmt: skip
+
+
+def test_estimates_are_recorded_with_their_arrival_and_seq_gaps_counted(path):
+    w = make_writer(path, estimator_json={"model": "m", "horizon": 2})
+    rec = Recorder(w, wrench_period_ns=P).start()
+    for seq, frame, force in [(0, 10, 0.1), (1, 11, 0.2), (4, 14, 0.5)]:
+        rec.put_estimate(_estimate(seq, frame, force), t_recv_ns=frame * 16 * MS + 4 * MS)
+    bad = _estimate(5, 15, 0.6)
+    del bad["force"]
+    rec.put_estimate(bad, 0)
+    counters = rec.close("complete")
+    assert counters["estimate"] == {"received": 4, "dropped": 0, "written": 3, "rejected": 1,
+                                    "gaps": 2, "gap_events": 1}  # fmt: skip
+    with open_experiment(path) as e:
+        assert e.n_estimates == 3 and e.estimator == {"model": "m", "horizon": 2}
+        assert e["estimate/seq"].tolist() == [0, 1, 4]
+        assert e["estimate/frame_index"].tolist() == [10, 11, 14]
+        assert e["estimate/force"].tolist() == pytest.approx([0.1, 0.2, 0.5])
+        assert e["estimate/t_recv_ns"].tolist() == [(f * 16 + 4) * MS for f in (10, 11, 14)]
+        assert set(e["estimate/horizon"].tolist()) == {2}
+        assert set(e["estimate/latency_ns"].tolist()) == {3 * MS}
+        assert "estimate: 2 missing after 1" in [d for _, k, d in e.events if k == "gap"]
+        assert any(k == "error" and "estimate refused" in d for _, k, d in e.events)
+
+
+def test_a_file_without_estimate_datasets_reads_them_as_empty(path):
+    make_writer(path).close("complete")
+    with h5py.File(path, "a") as f:  # as written before /estimate existed
+        del f["estimate"]
+        del f.attrs["estimator"]
+    with open_experiment(path) as e:
+        assert e.n_estimates == 0 and e.estimator == {}
+        assert e["estimate/force"].shape == (0,) and e["estimate/force"].dtype == np.float32
 
 
 def test_bad_input_names_the_field_and_leaves_the_file_consistent(path):

@@ -1,5 +1,7 @@
-"""Training: EMA arithmetic, checkpoint contents and round trip, determinism and resume, and that a
-short run learns (lower training loss, beats the constant predictor on a held-out experiment)."""
+"""Training: EMA arithmetic, checkpoint contents and round trip, determinism and resume (on the
+small synthetic files of tests/_model_data.py), and that a short run on a recorded mock session
+learns (lower training loss, beats the constant predictor on a held-out experiment;
+tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -83,16 +85,23 @@ def test_same_seed_gives_same_weights_and_resume_continues_exactly(data_dir, tmp
     assert torch.load(state_path(c), weights_only=False)["step"] == 6
 
 
-def test_short_training_lowers_loss_and_beats_constant_predictor_on_held_out(data_dir, tmp_path):
-    out = tmp_path / "ckpt.pt"
-    result = train(config(data_dir, out, max_steps=200, val_every=5))
+def test_short_training_on_a_recorded_mock_session_learns_and_beats_constant_on_held_out(
+    trained_checkpoint,
+):
+    """The conftest fixtures: a `rig session --mock` recording (3 x 6 s), resnet2d-s trained for
+    600 steps on two experiments; the third (exp-001) is never trained on."""
+    result, folder = trained_checkpoint["result"], trained_checkpoint["dir"]
+    held_name = trained_checkpoint["held_out"]
     losses = result["losses"]
-    assert np.mean(losses[-10:]) < 0.3 * np.mean(losses[:10])
-    model, ckpt = load_model(out)
-    train_y = ForceDataset(
-        [data_dir / "exp-000.h5", data_dir / "exp-001.h5"], "depth1", 1
-    ).targets()
-    held = ForceDataset([data_dir / "exp-002.h5"], "depth1", 1)
+    assert len(losses) == trained_checkpoint["steps"]
+    first, last = float(np.mean(losses[:10])), float(np.mean(losses[-20:]))
+    assert last < 0.5 * first, (first, last)
+    model, ckpt = load_model(trained_checkpoint["path"])
+    assert ckpt["val_experiments"] == [held_name] and held_name not in ckpt["train_experiments"]
+    train_files = [folder / f"{n}.h5" for n in ckpt["train_experiments"]]
+    train_y = ForceDataset(train_files, "depth1", 1).targets()
+    held = ForceDataset([folder / f"{held_name}.h5"], "depth1", 1)
+    assert len(held) > 300  # ~6 s of valid labels at 60 Hz
     y, yhat = predict(model, held)
     constant = float(np.mean(np.abs(y - train_y.mean())))
     mae = float(np.mean(np.abs(yhat - y)))

@@ -3,8 +3,8 @@
 Timing: each frame carries t_device_ns, the acquisition start on the OCT's own clock. The receive
 time of a frame is stamped when its first bytes (the header) arrive, as a frame grabber stamps a
 frame at its start: the ~1 MB transfer behind the header, and however long this process takes to
-read it, add nothing. A ClockFit of that receive time against t_device_ns tracks the lower
-envelope, i.e. the *send* time of a frame as a function of its acquisition start. The adapter
+read it, add nothing. A line fitted under those receive times against t_device_ns (the lower
+envelope) is the *send* time of a frame as a function of its acquisition start. The adapter
 sends a frame when its acquisition ends, so the fitted value is the host time of the end of the
 window, and
 
@@ -19,8 +19,10 @@ discarded (it is not data yet) and the grabber reconnects with exponential backo
 reconnect_backoff_s up to reconnect_max_s between tries, until stopped; frames sent meanwhile show
 up as a gap in frame_index (counter `dropped`). The clock fit survives reconnects (same device).
 
-Late bursts (a stalled adapter, a starved sender, the first frames after connecting) would bend
-the fitted line: ClockFit trims outliers around its own fit, but a backlog draining over a few
+The line is the lower convex hull of the on-time frames of the last 10 s (SendTimeFit): it lies
+under every receive time and touches the earliest, so frames that arrive late because a process
+was busy do not pull it up, however many they are. Late bursts (a stalled adapter, a starved
+sender, the first frames after connecting) would still bend it: a backlog draining over a few
 frames looks like a slope. So SendTimeFit gates the samples first: with host and device clocks
 within 1000 ppm, t_recv - t_device over the last two seconds has a lower envelope that moves by
 well under a millisecond; a frame more than `gate_ns` above it was sent late and is not fitted
@@ -37,7 +39,6 @@ from collections import deque
 from collections.abc import Mapping
 from urllib.parse import urlparse
 
-from drivers.clockfit import ClockFit
 from drivers.oct.grabber import FrameGrabber, OCTConnectionError, OCTError, Volume
 from drivers.oct.protocol import Decoder
 
@@ -52,17 +53,42 @@ def parse_tcp_url(url: str) -> tuple[str, int]:
 
 
 class SendTimeFit:
-    """ClockFit of receive time against device time, fed only with frames that were on time."""
+    """The send-time line of a frame stream: under every on-time frame's receive time.
 
-    def __init__(self, gate_ns: int, window: int = 120, keep: int = 256):
+    Every delay is positive, so the line that lies below all (t_device, t_recv) points and
+    touches the earliest ones is the send time as a function of the device time: the edge of the
+    points' lower convex hull over their mean device time (the linear programme of Moon, Skelly
+    and Towsley for one-way delays). Unlike a quantile of residuals, it is not pulled up when most
+    frames arrive late (a sender or a receiver starved in a busy process): the few on-time frames
+    define it. The slope is kept within `max_ppm` of 1 (clocks of the same kind).
+    """
+
+    def __init__(
+        self,
+        gate_ns: int,
+        window: int = 120,
+        keep: int = 600,
+        max_ppm: float = 1000.0,
+        refit_every: int = 8,
+    ):
         self.gate_ns = int(gate_ns)
-        self.fit = ClockFit(1.0)  # host ns per device ns
+        self.refit_every = int(refit_every)
+        self._since = 0
+        self.max_ppm = float(max_ppm)
         self._d: deque[int] = deque(maxlen=window)
         self._recent: deque[tuple[int, int]] = deque(maxlen=keep)
+        self._pts: deque[tuple[int, int]] = deque(maxlen=keep)  # the on-time (fitted) frames
+        self._x0 = 0
+        self._y0 = 0
+        self._slope = 1.0
+        self._intercept = 0.0
         self.late = 0
         self.restarts = 0
+        self.samples = 0
 
     def update(self, t_device_ns: int, t_recv_ns: int) -> int:
+        """Add one frame; its fitted send time (ns)."""
+        self.samples += 1
         d = t_recv_ns - t_device_ns
         self._recent.append((t_device_ns, t_recv_ns))
         floor = min(self._d) if self._d else None
@@ -70,25 +96,77 @@ class SendTimeFit:
         if floor is None or d < floor - self.gate_ns:
             if floor is not None:
                 self.restarts += 1
-            self.fit = ClockFit(1.0)
-            for td, tr in self._recent:
-                if tr - td - d <= self.gate_ns:
-                    self.fit.update(td, tr)
-            return self.fit.predict(t_device_ns)
-        if d - floor > self.gate_ns:
+            self._pts = deque(
+                ((td, tr) for td, tr in self._recent if tr - td - d <= self.gate_ns),
+                maxlen=self._pts.maxlen,
+            )
+            self._refit()
+        elif d - floor > self.gate_ns:
             self.late += 1
-            return self.fit.predict(t_device_ns)
-        return self.fit.update(t_device_ns, t_recv_ns)
+        else:
+            self._pts.append((t_device_ns, t_recv_ns))
+            self._since += 1
+            # refit when the point falls below the line (it must stay under every point), while
+            # the window fills, and every few frames (the oldest points leave the window)
+            if (
+                t_recv_ns < self.predict(t_device_ns)
+                or len(self._pts) < 32
+                or self._since >= self.refit_every
+            ):
+                self._refit()
+        return self.predict(t_device_ns)
+
+    def _refit(self) -> None:
+        self._since = 0
+        pts = self._pts
+        self._x0, self._y0 = pts[0]
+        xs = [td - self._x0 for td, _ in pts]
+        ys = [tr - self._y0 for _, tr in pts]
+        lo, hi = 1.0 - self.max_ppm * 1e-6, 1.0 + self.max_ppm * 1e-6
+        slope = self._slope if lo <= self._slope <= hi else 1.0
+        hull: list[int] = []  # indices of the lower convex hull (xs ascending)
+        for i in range(len(xs)):
+            while len(hull) >= 2:
+                j, k = hull[-2], hull[-1]
+                # drop k when it lies on or above the line from j to i
+                if (ys[k] - ys[j]) * (xs[i] - xs[j]) >= (ys[i] - ys[j]) * (xs[k] - xs[j]):
+                    hull.pop()
+                else:
+                    break
+            hull.append(i)
+        if len(hull) >= 2:
+            mean_x = sum(xs) / len(xs)
+            for j, k in zip(hull, hull[1:], strict=False):
+                if xs[k] >= mean_x or k == hull[-1]:
+                    if xs[k] > xs[j]:
+                        slope = (ys[k] - ys[j]) / (xs[k] - xs[j])
+                    break
+        slope = min(max(slope, lo), hi)
+        self._slope = slope
+        self._intercept = min(y - slope * x for x, y in zip(xs, ys, strict=True))
 
     @property
     def rate(self) -> float:
-        return self.fit.rate
+        """Fitted host ns per device ns."""
+        return self._slope
 
     def predict(self, t_device_ns: int) -> int:
-        return self.fit.predict(t_device_ns)
+        return self._y0 + int(round(self._intercept + self._slope * (t_device_ns - self._x0)))
 
     def stats(self) -> dict:
-        return {**self.fit.stats(), "late": self.late, "restarts": self.restarts}
+        res = [tr - self.predict(td) for td, tr in self._pts]
+        mean = sum(res) / len(res) if res else 0.0
+        return {
+            "rate_ns_per_count": self._slope,
+            "offset_ns": self.predict(0) if self._pts else 0,
+            "residual_rms_ns": (sum((r - mean) ** 2 for r in res) / len(res)) ** 0.5
+            if res
+            else 0.0,
+            "samples": self.samples,
+            "fitted": len(self._pts),
+            "late": self.late,
+            "restarts": self.restarts,
+        }
 
 
 class StreamGrabber(FrameGrabber):

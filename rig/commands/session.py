@@ -33,6 +33,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--session-id", help="folder name under DIR (default: UTC time of the start)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--estimate",
+        type=Path,
+        metavar="CKPT",
+        help="run the live estimator (rig serve) on this checkpoint beside the session: "
+        "estimates recorded in /estimate, limits [safety] estimate_limit_n, predict_limit_n",
+    )
+    parser.add_argument(
+        "--estimate-device", default="cpu", help="torch device of the estimator (cpu, cuda)"
+    )
+    parser.add_argument(
+        "--no-sensor",
+        action="store_true",
+        help="no force sensor (session.force_sensor = false): needs --estimate and "
+        "[safety] estimate_stop = true",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,5 +71,8 @@ def run(args: argparse.Namespace) -> int:
         display=args.display,
         session_id=args.session_id,
         quiet=args.quiet,
+        estimate=args.estimate,
+        estimate_device=args.estimate_device,
+        no_sensor=args.no_sensor,
     )
     return run_session(opts)

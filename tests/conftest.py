@@ -1,0 +1,61 @@
+"""Fixtures shared across test modules: one recorded mock session, and a model trained on it.
+
+`recorded_session` records a short session once per test run, through the real `rig session
+--mock` code path (`rig.session.run_session`: the mock rig in a child process, the bus, the
+recorder), so the training and live-estimation tests learn from the same kind of files the rig
+writes. `trained_checkpoint` trains the cheapest model of the zoo (resnet2d-s, single depth maps)
+on it once; the learning test checks what it learned, the estimate-session tests run it live.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+# fast approach, no measured-force stop, every depth drawn in the paper's 1-3 mm (not the demo's
+# last-to-max-depth push, whose rate-dependent ~2-3 N peaks a single-frame model cannot fit), and
+# ephemeral bus ports so parallel test runs never collide
+RECORD_OVERRIDES = {
+    "session": {"approach_height_mm": 0.3, "approach_speed": 1.0, "mock_last_to_max_depth": False},
+    "safety": {"force_limit_n": 8.0},
+    "bus": {"endpoint": "tcp://127.0.0.1:0", "estimate_endpoint": "tcp://127.0.0.1:0"},
+}
+EXPERIMENTS = 3
+DURATION_S = 6.0
+HELD_OUT = "exp-001"  # the middle experiment: its forces lie inside the training range
+MODEL = "resnet2d-s"
+STEPS = 600
+
+
+@pytest.fixture(scope="session")
+def recorded_session(tmp_path_factory) -> dict:
+    """3 sine experiments x 6 s on the default mock rig (clock offsets, drift, jitter)."""
+    from rig.session import SessionOptions, run_session
+
+    out = tmp_path_factory.mktemp("recorded")
+    opts = SessionOptions(
+        mock=True, experiments=EXPERIMENTS, trajectory="sine", duration_s=DURATION_S,
+        out=out, seed=11, session_id="rec", quiet=True, overrides=RECORD_OVERRIDES,
+        clear_stops_as="test operator",
+    )  # fmt: skip
+    rc = run_session(opts)
+    folder = out / "rec"
+    files = sorted(folder.glob("exp-*.h5"))
+    assert rc == 0 and len(files) == EXPERIMENTS, (rc, files)
+    return {"dir": folder, "files": files, "held_out": HELD_OUT}
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(recorded_session, tmp_path_factory) -> dict:
+    """resnet2d-s trained for 600 steps (a few seconds) on the recorded session, exp-001 held
+    out."""
+    from inference.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("trained") / f"{MODEL}.pt"
+    cfg = TrainConfig(
+        data=[str(recorded_session["dir"])], model=MODEL, out=str(out), p=1, epochs=1000,
+        max_steps=STEPS, batch=8, lr=1e-3, seed=3, val=[HELD_OUT], val_every=5, progress=False,
+    )  # fmt: skip
+    result = train(cfg, log=lambda line: None)
+    return {"path": Path(out), "result": result, "steps": STEPS, **recorded_session}
