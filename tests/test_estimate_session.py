@@ -58,10 +58,13 @@ def _check_estimate_stop(exp_path, truth_path):
         assert len(k) == 1 and force[k[0]] > LOW_LIMIT  # the estimate that tripped is on file
         assert np.all(force[: k[0]] <= LOW_LIMIT)  # and it was the first one over the limit
         t_trip_recv = int(e["estimate/t_recv_ns"][k[0]])
-        # every estimate names a recorded volume, and carries its time
+        # every estimate names a recorded volume and carries its time; only the first one or two
+        # may be of a volume received just before the recording began
         t_by_frame = dict(zip(e["oct/frame_index"].tolist(), e["oct/t_ns"].tolist(), strict=True))
-        assert set(fi.tolist()) <= set(t_by_frame)
-        assert [t_by_frame[f] for f in fi.tolist()] == e["estimate/t_ns"].tolist()
+        inside = fi >= e["oct/frame_index"][0]
+        assert np.count_nonzero(~inside) <= 2 and np.all(inside[np.argmax(inside) :])
+        assert set(fi[inside].tolist()) <= set(t_by_frame)
+        assert [t_by_frame[f] for f in fi[inside].tolist()] == e["estimate/t_ns"][inside].tolist()
         assert np.all(np.diff(e["estimate/seq"]) >= 1) and np.all(e["estimate/horizon"] == 0)
         assert np.all(e["estimate/latency_ns"] > 0)
         assert e.estimator["model"] == "resnet2d-s" and e.estimator["horizon"] == 0
@@ -89,9 +92,10 @@ def test_an_estimate_over_its_limit_stops_the_hexapod_and_is_recorded(trained_ch
         assert peak < NO_LIMIT["safety"]["force_limit_n"]  # the measured force never tripped
         # the live estimates follow the measured labels of the same volumes
         row = {f: i for i, f in enumerate(e["oct/frame_index"].tolist())}
-        idx = np.array([row[f] for f in e["estimate/frame_index"].tolist()])
+        idx = np.array([row[f] for f in e["estimate/frame_index"].tolist() if f in row])
         ok = e["label/valid"][idx]
-        est, lab = e["estimate/force"][ok], e["label/force"][idx][ok]
+        in_file = np.isin(e["estimate/frame_index"], e["oct/frame_index"])
+        est, lab = e["estimate/force"][in_file][ok], e["label/force"][idx][ok]
         assert len(est) > 10 and float(np.mean(np.abs(est - lab))) < 0.1
 
 
