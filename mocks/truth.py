@@ -44,6 +44,10 @@ LAYOUT: dict[str, dict[str, tuple[str, tuple[int, ...], str]]] = {
     },
     "netft": {
         "t_send_ns": ("i8", (), "ns"),
+        # when the mock really put the record on its link: later than t_send_ns (the device's
+        # scheduled send tick) when the mock's own loop woke late; that lateness is the mock's,
+        # not the stack's, so latency budgets are measured from here
+        "t_emit_ns": ("i8", (), "ns"),
         "rdt_sequence": ("u4", (), "1"),
         "ft_sequence": ("u4", (), "1"),
         "counts": ("i4", (6,), "counts"),
@@ -110,12 +114,23 @@ class TruthWriter:
             b["force"].append(f)
             b["indentation"].append(float(indentation_mm))
 
-    def netft_sent(self, t_send_ns: int, rdt_sequence: int, ft_sequence: int, counts, wrench_true):
+    def netft_sent(
+        self,
+        t_send_ns: int,
+        rdt_sequence: int,
+        ft_sequence: int,
+        counts,
+        wrench_true,
+        t_emit_ns: int | None = None,
+    ):
         c = np.asarray(counts, dtype=np.int32).reshape(6)
         w = np.asarray(wrench_true, dtype=np.float64).reshape(6)
         with self._lock:
             b = self._buf["netft"]
             b["t_send_ns"].append(int(t_send_ns))
+            b["t_emit_ns"].append(
+                int(t_send_ns if t_emit_ns is None else max(t_emit_ns, t_send_ns))
+            )
             b["rdt_sequence"].append(int(rdt_sequence) & 0xFFFFFFFF)
             b["ft_sequence"].append(int(ft_sequence) & 0xFFFFFFFF)
             b["counts"].append(c)

@@ -26,6 +26,8 @@ EXPECTED = {
     "hexapod/t_recv_ns": ("int64", (0,)),
     "hexapod/command": ("|S256", (0,)),
 }
+# Beyond DESIGN.md's layout (documented in mocks/truth.py): when the mock really emitted a record.
+EXTENSIONS = {"netft/t_emit_ns": ("int64", (0,))}
 
 
 @pytest.fixture
@@ -35,14 +37,14 @@ def writer(tmp_path):
     w.close()
 
 
-def test_layout_is_exactly_the_design_schema(writer):
+def test_layout_is_the_design_schema_plus_documented_extensions(writer):
     writer.flush()
     with h5py.File(writer.path, "r", libver="latest", swmr=True) as f:
         assert int(f.attrs["schema"]) == 1
         found = {}
         f.visititems(lambda n, o: found.update({n: o}) if isinstance(o, h5py.Dataset) else None)
-        assert sorted(found) == sorted(EXPECTED)
-        for name, (dtype, shape) in EXPECTED.items():
+        assert sorted(found) == sorted(EXPECTED | EXTENSIONS)
+        for name, (dtype, shape) in (EXPECTED | EXTENSIONS).items():
             assert (str(found[name].dtype), found[name].shape) == (dtype, shape), name
         assert f["tip/force"].attrs["units"] == "N"
         assert f["tip/indentation"].attrs["units"] == "mm"
@@ -61,6 +63,7 @@ def test_rows_round_trip_with_their_values(writer):
     assert tr.tip.force.tolist() == [[0.1, -0.2, 0.3]]
     assert tr.tip.indentation.tolist() == [1.5]
     assert tr.netft.rdt_sequence.tolist() == [7]
+    assert tr["netft/t_emit_ns"].tolist() == [20]  # not given: the scheduled send time
     assert tr.netft.ft_sequence.tolist() == [0xFFFFFFFF]
     assert tr.netft.counts.tolist() == [[1, -2, 3, -4, 5, -6]]
     assert np.allclose(tr.netft.wrench_true, [[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]])

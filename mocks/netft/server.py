@@ -361,7 +361,7 @@ class NetFTMock:
         s["rdt"] = (s["rdt"] + 1) & 0xFFFFFFFF
         rec = (s["rdt"], ft_seq, status, counts)
         if self.truth is not None:
-            self.truth.netft_sent(t, s["rdt"], ft_seq, counts, true)
+            self.truth.netft_sent(t, s["rdt"], ft_seq, counts, true, t_emit_ns=time.monotonic_ns())
         self._batch.append((t, rec))
         if s["mode"] == "realtime" or len(self._batch) >= self.buffer_size:
             self._emit(self._batch)

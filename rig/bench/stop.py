@@ -83,12 +83,14 @@ def _trips(cfg, n: int, rng: random.Random) -> tuple[list[tuple[int, int]], int]
         hx.close()
 
 
-def _latencies(truth, seqs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
-    """(from the record's send time, from its arrival) to the next #24 at the mock, ms."""
+def _latencies(truth, seqs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(from the record's scheduled send tick, from its emission by the mock, from its arrival)
+    to the next #24 at the mock, ms."""
     ft, ts = truth["netft/ft_sequence"], truth["netft/t_send_ns"]
+    te = truth["netft/t_emit_ns"]
     cmd, tc = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
     t24 = np.sort(tc[cmd == "#24"])
-    sent, arrived = [], []
+    sent, emitted, arrived = [], [], []
     for s, t_recv in seqs:
         k = np.flatnonzero(ft == s)
         if not len(k):
@@ -97,8 +99,10 @@ def _latencies(truth, seqs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarr
         j = np.searchsorted(t24, t_send)
         if j < len(t24):
             sent.append(t24[j] - t_send)
+            emitted.append(t24[j] - te[k[0]])
             arrived.append(t24[j] - t_recv)
-    return np.asarray(sent, float) / 1e6, np.asarray(arrived, float) / 1e6
+    ms = [np.asarray(x, float) / 1e6 for x in (sent, emitted, arrived)]
+    return ms[0], ms[1], ms[2]
 
 
 def _sync(cfg, out_dir: Path, duration_s: float, seed: int):
@@ -164,7 +168,7 @@ def run(args: argparse.Namespace) -> str:
             seqs, errors = _trips(load(quiet).replace(**config_overrides(ready)), args.trips, rng)
         finally:
             child.close()
-        sent, arrived = _latencies(open_truth(tmp / "truth-trips.h5"), seqs)
+        sent, emitted, arrived = _latencies(open_truth(tmp / "truth-trips.h5"), seqs)
         child = MockChild(None, tmp / "truth-sync.h5")
         ready = child.start()
         try:
@@ -180,14 +184,18 @@ def run(args: argparse.Namespace) -> str:
         return f"| {name} | {len(ms)} | {p50:.3f} | {p99:.3f} | {mx:.3f} | {verdict} |"
 
     lines = [
-        "Threshold stop to `#24` received by the hexapod mock (truth file), from the Net F/T "
-        "mock's send time of the first wrench record over the limit, and from that record's "
-        "arrival at the stack (its host receive time). The mock rig runs in its own process "
-        f"without transport jitter; load average {load_avg:.1f} at the start.",
+        "Threshold stop to `#24` received by the hexapod mock (truth file), measured from three "
+        "points of the first wrench record over the limit: its scheduled send tick on the Net "
+        "F/T mock's clock (`/netft/t_send_ns`), the moment the mock really put it on the link "
+        "(`/netft/t_emit_ns`; later than the tick when the mock's own Python loop woke late, "
+        "which is the mock's lateness, not the stack's), and its arrival at the stack (its host "
+        "receive time). The mock rig runs in its own process without transport jitter; load "
+        f"average {load_avg:.1f} at the start.",
         "",
         "| from | trips | p50 (ms) | p99 (ms) | max (ms) | budget p99 < 2 ms |",
         "|---|---:|---:|---:|---:|---|",
-        row("send time (truth)", sent),
+        row("scheduled send tick (truth t_send_ns)", sent),
+        row("emission by the mock (truth t_emit_ns)", emitted),
         row("arrival (t_recv_ns)", arrived),
         "",
         f"Listener errors during the trips: {errors}.",
