@@ -17,7 +17,7 @@ class TruthRows:
         self.rows: list[tuple] = []
         self._lock = threading.Lock()
 
-    def netft_sent(self, t_send_ns, rdt_sequence, ft_sequence, counts, wrench_true):
+    def netft_sent(self, t_send_ns, rdt_sequence, ft_sequence, counts, wrench_true, t_emit_ns=None):
         with self._lock:
             self.rows.append((t_send_ns, rdt_sequence, ft_sequence, tuple(counts)))
 

@@ -9,9 +9,27 @@ on it once; the learning test checks what it learned, the estimate-session tests
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import pytest
+
+
+@pytest.fixture
+def no_threads_left():
+    """Fails a test whose grabber or mock threads outlive its fixtures (use with usefixtures)."""
+    before = set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 3
+    while True:
+        left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+        if not left:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"threads left running: {left}")
+        time.sleep(0.05)
+
 
 # fast approach, no measured-force stop, every depth drawn in the paper's 1-3 mm (not the demo's
 # last-to-max-depth push, whose rate-dependent ~2-3 N peaks a single-frame model cannot fit), and

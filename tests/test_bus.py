@@ -107,13 +107,18 @@ def test_messages_dropped_at_the_high_water_mark_are_counted_as_gaps():
         for i in range(n):  # the subscriber reads nothing meanwhile: ZeroMQ must drop
             pub.publish("wrench", bus.wrench_header(i, i, 0, [0, 0, 0]), np.zeros(6))
         got = sub.drain()
-        pub.publish("wrench", bus.wrench_header(n, n, 0, [0, 0, 0]), np.zeros(6))
-        last = sub.recv(1000)
-        assert last is not None and last.header["seq"] == n
+        # ZeroMQ reopens a full pipe only once the reader's progress has reached the writer
+        # (asynchronously), so the next messages may be dropped too: publish until one arrives.
+        seq, last = n, None
+        while last is None and seq < n + 50:
+            pub.publish("wrench", bus.wrench_header(seq, seq, 0, [0, 0, 0]), np.zeros(6))
+            seq += 1
+            last = sub.recv(200)
+        assert last is not None and last.header["seq"] == seq - 1
         received = len(got) + 1
         assert received < n  # drops really happened
         assert sub.received["wrench"] == received
-        assert received + sub.gaps["wrench"] == n + 1
+        assert received + sub.gaps["wrench"] == seq  # every message published is one or the other
 
 
 def test_a_subscriber_that_never_reads_does_not_block_the_publisher():

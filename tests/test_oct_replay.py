@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import h5py
@@ -12,22 +11,7 @@ import pytest
 from drivers import oct as droct
 from drivers.oct import OCTError, ReplayGrabber
 
-pytestmark = pytest.mark.timeout(60)
-
-
-@pytest.fixture(autouse=True)
-def no_threads_left():
-    """Every grabber and mock thread a test starts is gone when its fixtures are torn down."""
-    before = set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 3
-    while True:
-        left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
-        if not left:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"threads left running: {left}")
-        time.sleep(0.05)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("no_threads_left")]
 
 
 PERIOD = 16_666_667

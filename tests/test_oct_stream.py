@@ -15,22 +15,7 @@ from drivers.oct.protocol import encode_frame
 from mocks.clock import DeviceClock
 from mocks.oct import OCTMock, Surface
 
-pytestmark = pytest.mark.timeout(60)
-
-
-@pytest.fixture(autouse=True)
-def no_threads_left():
-    """Every grabber and mock thread a test starts is gone when its fixtures are torn down."""
-    before = set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 3
-    while True:
-        left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
-        if not left:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"threads left running: {left}")
-        time.sleep(0.05)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("no_threads_left")]
 
 
 class Truth:

@@ -28,7 +28,7 @@ class _Truth:
     def __init__(self):
         self.sent: dict[int, int] = {}
 
-    def netft_sent(self, t_send_ns, rdt_sequence, ft_sequence, counts, wrench_true):
+    def netft_sent(self, t_send_ns, rdt_sequence, ft_sequence, counts, wrench_true, t_emit_ns=None):
         self.sent[ft_sequence] = t_send_ns
 
 
