@@ -65,3 +65,30 @@ def write_config(path: Path, endpoints: dict, *extra: dict) -> Path:
 
 def interp_rows(t_query: np.ndarray, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t_query, t, rows[:, j]) for j in range(rows.shape[1])])
+
+
+class ChildMockRig:
+    """The default mock rig in its own process (what `rig session --mock` runs), with a truth
+    file; the same faces as MockRig that the tests use (config(), cfg, truth_path, close()).
+
+    Real devices do not share the session's interpreter: an in-process mock competes for the GIL
+    with the session's receive threads and sends late, which would measure the mock, not the
+    stack. The synchronisation assertions therefore run against this one.
+    """
+
+    def __init__(self, tmp_dir: Path):
+        from rig.config import load
+        from rig.session import MockChild
+
+        self.truth_path = Path(tmp_dir) / "truth.h5"
+        self.cfg = load()
+        self._child = MockChild(None, self.truth_path)
+        self.endpoints = self._child.start()
+
+    def config(self):
+        from mocks.rig import config_overrides
+
+        return self.cfg.replace(**config_overrides(self.endpoints))
+
+    def close(self) -> None:
+        self._child.close()

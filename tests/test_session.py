@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import tomli_w
 
-from mocks.rig import start_mock_rig
 from mocks.truth import open_truth
 from recorder import open_experiment
 from rig.session import Session, SessionOptions, make_plans
 from tests._session_helpers import (
     FAST,
     NO_LIMIT,
+    ChildMockRig,
     interp_rows,
     merged,
     run_session,
@@ -31,11 +31,12 @@ from tests._session_helpers import (
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """A 10 s sine session on the default mock rig (clock offsets, 100 ppm drift, 1 ms jitter)."""
+    """A 10 s sine session on the default mock rig (clock offsets, 100 ppm drift, 1 ms jitter),
+    the mock in its own process as real devices are."""
     tmp = tmp_path_factory.mktemp("session")
-    rig = start_mock_rig(tmp, overrides=FAST)
+    rig = ChildMockRig(tmp)
     try:
-        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7, overrides=NO_LIMIT)
+        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7, overrides=merged(FAST, NO_LIMIT))
         truth_path = rig.truth_path
         tool = rig.cfg["tool"]
     finally:
