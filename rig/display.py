@@ -226,29 +226,23 @@ class DisplayState:
 
     def snapshot(self, now_ns: int | None = None) -> dict:
         """The whole window (for a new page and for the terminal)."""
-        now = time.monotonic_ns() if now_ns is None else now_ns
-        with self._lock:
-            t_min = self._t(now) - self.window_s - 1.0
-            for s in (self.measured, self.estimated, self.predicted):
-                s.trim(t_min)
-            out = self._status(now)
-            out.update(type="snapshot")
-            for key, series in (("m", self.measured), ("e", self.estimated), ("p", self.predicted)):
-                out[key] = list(series.points)
-                out[key + "0"] = series.count - len(series.points)
-        return out
+        return self._message("snapshot", now_ns, lambda series: list(series.points))
 
     def take_update(self, now_ns: int | None = None) -> dict:
         """The samples since the previous update, with the current status."""
+        return self._message("update", now_ns, lambda series: series.take())
+
+    def _message(self, kind: str, now_ns: int | None, points) -> dict:
+        """Status plus, per series, `points(series)` and how many samples came before them."""
         now = time.monotonic_ns() if now_ns is None else now_ns
         with self._lock:
             t_min = self._t(now) - self.window_s - 1.0
             for s in (self.measured, self.estimated, self.predicted):
                 s.trim(t_min)
             out = self._status(now)
-            out.update(type="update")
+            out.update(type=kind)
             for key, series in (("m", self.measured), ("e", self.estimated), ("p", self.predicted)):
-                out[key] = series.take()
+                out[key] = points(series)
                 out[key + "0"] = series.count - len(out[key])
         return out
 

@@ -32,6 +32,16 @@ ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE)
 OPERATOR = "operator"
 
 
+def _wait_until(done: Callable[[], bool], timeout: float) -> bool:
+    """Poll `done` every millisecond until it holds or `timeout` seconds pass."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
 class Trip(NamedTuple):
     t_ns: int
     cause: str
@@ -197,12 +207,7 @@ class ForceLimitMonitor:
 
     def wait_processed(self, count: int, timeout: float) -> bool:
         """Wait until `count` samples have been fully handled (e.g. the one that tripped)."""
-        deadline = time.monotonic() + timeout
-        while self.processed < count:
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.001)
-        return True
+        return _wait_until(lambda: self.processed >= count, timeout)
 
 
 # --- stale streams ----------------------------------------------------------------------------
@@ -393,9 +398,4 @@ class EstimateMonitor:
 
     def wait_processed(self, count: int, timeout: float) -> bool:
         """Wait until `count` estimates have been fully handled (e.g. the one that tripped)."""
-        deadline = time.monotonic() + timeout
-        while self.processed < count:
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.001)
-        return True
+        return _wait_until(lambda: self.processed >= count, timeout)
