@@ -1,6 +1,6 @@
 """Datasets over experiment files: windows of preprocessed OCT frames and their force labels.
 
-An experiment file (DESIGN.md schema 1) holds /oct/volume (N, 32, 32, 430) uint16, /label/force
+An experiment file (schema 1, docs/design.md) holds /oct/volume (N, 32, 32, 430) uint16, /label/force
 (N,) in N and /label/valid (N,). A sample of history p and horizon f ends at frame i and is
 labelled with the force of frame i + f: windows never cross experiments and skip invalid labels.
 Representations: "volume" (downsampled, min-max normalised volumes), "pseudo" (pseudo volumes from
@@ -78,11 +78,12 @@ def experiment_name(path: Path) -> str:
     return Path(path).stem
 
 
-def _open(path: Path) -> h5py.File:
-    try:  # files being written, and files left by a crash, are SWMR
-        return h5py.File(path, "r", swmr=True)
-    except (OSError, ValueError):
-        return h5py.File(path, "r")
+def _open(path: Path):
+    """Through the recorder's reader: bounded (never hangs), and a truncated, foreign or damaged
+    file raises recorder.reader.ExperimentFileError naming it; data never written never comes."""
+    from recorder.reader import open_experiment
+
+    return open_experiment(path)
 
 
 def _preprocess(base: str, raw: np.ndarray, prep: Preprocessing) -> np.ndarray:
@@ -121,15 +122,15 @@ def load_experiment(
     path = Path(path)
     cpath = cache_path(path, base, prep, cache_dir)
     with _open(path) as f:
-        force = np.asarray(f["label/force"][()], dtype=np.float32)
-        valid = np.asarray(f["label/valid"][()], dtype=bool)
-        n = min(len(force), len(valid), f["oct/volume"].shape[0])
+        force = np.asarray(f["label/force"], dtype=np.float32)
+        valid = np.asarray(f["label/valid"], dtype=bool)
+        n = min(len(force), len(valid), f.n_volumes)
         if cpath.exists():
             with h5py.File(cpath, "r") as c:
                 frames = c["frames"][()]
             if len(frames) >= n:
                 return Experiment(experiment_name(path), path, frames[:n], force[:n], valid[:n])
-        vol = f["oct/volume"]
+        vol = f.volumes
         parts = [_preprocess(base, vol[i : i + _CHUNK], prep) for i in range(0, n, _CHUNK)]
     frames = np.concatenate(parts) if parts else np.zeros((0,), np.float32)
     cpath.parent.mkdir(parents=True, exist_ok=True)

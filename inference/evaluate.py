@@ -42,12 +42,14 @@ def wilcoxon(err_a: np.ndarray, err_b: np.ndarray) -> dict:
 
 
 def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu",
-                cache_dir=None) -> dict:  # fmt: skip
-    """{(experiment, frame): (target, prediction)} of a checkpoint over the experiments in data."""
+                cache_dir=None, loaded=None) -> dict:  # fmt: skip
+    """{(experiment, frame): (target, prediction)} of a checkpoint over the experiments in data.
+    `loaded`: the (model, checkpoint dict) of `inference.checkpoint.load_model`, when read."""
+    from inference.checkpoint import load_model
     from inference.data import ForceDataset, Preprocessing, find_experiments
-    from inference.train import load_model, predict
+    from inference.train import predict
 
-    model, ckpt = load_model(checkpoint, device)
+    model, ckpt = loaded if loaded is not None else load_model(checkpoint, device)
     ds = ForceDataset(find_experiments(data), ckpt["representation"], ckpt["p"], ckpt["f"],
                       Preprocessing(**ckpt["preprocessing"]), cache_dir)  # fmt: skip
     y, yhat = predict(model, ds, device)
@@ -58,10 +60,13 @@ def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu"
 
 def evaluate(checkpoint, data, compare=None, plots=None, device="cpu", cache_dir=None) -> dict:
     """The report: metrics of `checkpoint` (and of `compare`, with the Wilcoxon test on the frames
-    both models labelled) over the experiments in `data`; plots written under `plots`."""
-    runs = [predictions(checkpoint, data, device, cache_dir)]
-    if compare is not None:
-        runs.append(predictions(compare, data, device, cache_dir))
+    both models labelled) over the experiments in `data`; plots written under `plots`. Both
+    checkpoints are read (and refused, `inference.checkpoint.CheckpointError`) before any data."""
+    from inference.checkpoint import load_model
+
+    paths = [checkpoint] if compare is None else [checkpoint, compare]
+    loaded = [load_model(p, device) for p in paths]
+    runs = [predictions(p, data, device, cache_dir, m) for p, m in zip(paths, loaded, strict=True)]
     report: dict = {"data": [str(d) for d in data], "models": []}
     for run in runs:
         report["models"].append({k: run[k] for k in ("checkpoint", "model", "p", "f",

@@ -484,8 +484,9 @@ class StreamingEstimator:
         **kw,
     ) -> StreamingEstimator:
         """From a training checkpoint of `inference.train` (EMA weights, p, f, representation,
-        preprocessing parameters)."""
-        from inference.train import load_model
+        preprocessing parameters), read by `inference.checkpoint` (weights_only; anything that
+        is not one of our checkpoints is an `inference.checkpoint.CheckpointError`)."""
+        from inference.checkpoint import load_model
 
         model, ckpt = load_model(path, device)
         prep = ckpt.get("preprocessing") or {}

@@ -1,7 +1,9 @@
 """Training as the original (train_tfdata.py): MSE, Adam (eps 1e-6), batch 8, constant LR, an
 exponential moving average of the weights used for validation and saved, the best checkpoint by
 validation MAE. Resumable (a `<out>.last.pt` state after every epoch and at the end) and
-deterministic for a given seed (the shuffle of epoch e is drawn from seed + e).
+deterministic for a given seed (the shuffle of epoch e is drawn from seed + e). Both files are
+written and read by `inference.checkpoint` (atomic writes; weights_only reads that refuse anything
+but our own checkpoints with a `CheckpointError`).
 
 Multi-GPU: run under torchrun, e.g. `torchrun --nproc_per_node 4 -m rig.cli train ... --device
 cuda`; each process trains on its DistributedSampler shard with `--batch` samples per step
@@ -26,10 +28,12 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
-from inference import models
+from inference import checkpoint, models
+from inference.checkpoint import FORMAT, STATE_FORMAT, CheckpointError, load_model
 from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
 
-FORMAT = "octforce-checkpoint/1"
+__all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TrainConfig", "build_checkpoint",
+           "load_model", "predict", "state_path", "train"]  # fmt: skip
 
 
 class EMA:
@@ -121,34 +125,25 @@ def _set_seed(seed: int) -> None:
 
 
 def build_checkpoint(cfg: TrainConfig, model_state, rep, prep, train_names, val_names, metrics):
-    """Everything needed to rebuild the estimator, and where its weights came from."""
-    return {
+    """Everything needed to rebuild the estimator, and where its weights came from: tensors and
+    plain values only (inference.checkpoint reads it with weights_only=True)."""
+    return checkpoint.to_plain({
         "format": FORMAT,
         "model": cfg.model,
-        "model_args": {"history": cfg.p},
-        "p": cfg.p,
-        "f": cfg.f,
-        "representation": rep,
+        "model_args": {"history": int(cfg.p)},
+        "p": int(cfg.p),
+        "f": int(cfg.f),
+        "representation": str(rep),
         "preprocessing": prep.to_dict(),
-        "train_experiments": train_names,
-        "val_experiments": val_names,
+        "train_experiments": list(train_names),
+        "val_experiments": list(val_names),
         "metrics": metrics,
         "config": asdict(cfg),
         "world_size": _dist()[1],
-        "state_dict": model_state,
+        "state_dict": dict(model_state),
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "torch": torch.__version__,
-    }
-
-
-def load_model(path: str | Path, device: str = "cpu") -> tuple[nn.Module, dict]:
-    """The estimator a checkpoint describes (EMA weights, eval mode) and the checkpoint dict."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    if ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a training checkpoint (format {ckpt.get('format')!r})")
-    model = models.build(ckpt["model"], **ckpt["model_args"])
-    model.load_state_dict(ckpt["state_dict"])
-    return model.to(device).eval(), ckpt
+        "torch": str(torch.__version__),
+    })  # fmt: skip
 
 
 def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
@@ -192,11 +187,9 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
     start_epoch, step, best, history = 0, 0, math.inf, []
     spath = state_path(cfg.out)
     if cfg.resume and spath.exists():
-        st = torch.load(spath, map_location=device, weights_only=False)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        ema.load_state_dict(st["ema"])
-        start_epoch, step, best, history = st["epoch"], st["step"], st["best"], st["history"]
+        st = checkpoint.load_state(spath, device, cfg.model)
+        checkpoint.apply_state(spath, st, model, opt, ema)
+        start_epoch, step, best, history = st["epoch"], st["step"], float(st["best"]), st["history"]
         log(f"resumed from {spath} at epoch {start_epoch}, step {step}")
     net = nn.parallel.DistributedDataParallel(model) if distributed else model
     eval_model = copy.deepcopy(model)
@@ -218,13 +211,14 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
             best = score if val_set is not None else best
             ckpt = build_checkpoint(cfg, ema.shadow, rep, prep, train_names, val_names,
                                     {**metrics, "history": history})  # fmt: skip
-            torch.save(ckpt, cfg.out)
+            checkpoint.save(ckpt, cfg.out)
         return metrics
 
     def save_state(epoch: int) -> None:
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "ema": ema.state_dict(), "epoch": epoch, "step": step, "best": best,
-                    "history": history}, spath)  # fmt: skip
+        checkpoint.save({"format": STATE_FORMAT, "model_name": cfg.model,
+                         "model": model.state_dict(), "optimizer": opt.state_dict(),
+                         "ema": ema.state_dict(), "epoch": epoch, "step": step, "best": best,
+                         "history": history}, spath)  # fmt: skip
 
     from rich.progress import (
         BarColumn,

@@ -1,6 +1,6 @@
 """The mock rig's truth file: what really happened, on the host clock, to measure the stack against.
 
-Layout (DESIGN.md, schema 1; every time is host `time.monotonic_ns()`):
+Layout (docs/design.md, The mock rig and its truth; every time is host `time.monotonic_ns()`):
 
     /tip/t_ns (K,) int64  /tip/force (K, 3) N, tip frame  /tip/indentation (K,) mm
     /netft/t_send_ns (M,) int64  /netft/rdt_sequence /netft/ft_sequence (M,) uint32

@@ -8,7 +8,7 @@ grid (`rate_hz`, >= 1 kHz) in its own thread and records each step in the truth 
 between steps interpolate, queries past the newest step integrate up to it first (never past
 the present: see Causality), so every consumer sees one consistent history whatever thread asks.
 
-Geometry (DESIGN.md frames): pose [X Y Z mm, U V W deg], platform rotation R = Rx(U)·Ry(V)·Rz(W)
+Geometry (docs/design.md, Frames): pose [X Y Z mm, U V W deg], platform rotation R = Rx(U)·Ry(V)·Rz(W)
 (PI's order, pivot at the platform origin); the sensor sits at `tool.sensor_offset_mm` with
 mounting rotation `tool.sensor_rotation_deg`; the tip is `needle_length_mm` along `needle_axis`
 (platform coordinates) from the sensor origin. The tip frame is recorder.transform's: origin at

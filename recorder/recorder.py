@@ -12,12 +12,20 @@ rejected (bad input the writer refused, recorded as an `error` event), gaps (mis
 values seen in what was received: Net F/T `rdt_sequence`, OCT frame index, the estimator's `seq`),
 gap_events; labels: valid, invalid.
 
-    Recorder(writer, *, wrench_period_ns=2_000_000, queue_size=4096, label_latency_ns=50_000_000)
+    Recorder(writer, *, wrench_period_ns=2_000_000, queue_size=4096, label_latency_ns=50_000_000,
+             on_error=None)
         .start(); .put_volume(volume); .put_wrench(sample, tip, wrench=None)
         .put_pose(t_ns, pose, target); .put_event(t_ns, kind, detail)
         .put_estimate(header, t_recv_ns)   (the bus `estimate` header: seq, t_ns, frame_index,
                                             horizon, force, latency_ns)
         .counters -> dict;  .close(status) -> dict (final counters)
+        .write_error -> None, or the reason a write failed ("No space left on device")
+
+A write error (recorder.writer.WriteError: a full disk, an I/O error) ends the writing at once:
+`on_error(err)` is called from the writer thread (the session stops the hexapod there), every
+later sample is refused and counted as dropped, and close() finishes the file with the status
+"aborted: write error: <reason>" as far as the disk allows (ExperimentWriter.close). The final
+counters then count as `written` only the rows the file kept, and as `lost` the rest.
     `volume` has frame_index, t_ns, t_recv_ns, data (drivers.oct.Volume); `sample` has t_ns,
     t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench (drivers.ftsensor.WrenchSample).
 """
@@ -27,12 +35,13 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from recorder.sync import Labeler
-from recorder.writer import ExperimentWriter, WriterError
+from recorder.writer import ExperimentWriter, WriteError, WriterError
 
 MAX_GAP_EVENTS = 100  # per stream; further gaps are only counted
 
@@ -46,8 +55,11 @@ class Recorder:
         queue_size: int = 4096,
         label_latency_ns: int = 50_000_000,
         counters_interval_s: float = 1.0,
+        on_error: Callable[[WriteError], Any] | None = None,
     ):
         self.writer = writer
+        self.on_error = on_error
+        self.write_error: str | None = None
         self._queues = {
             s: queue.Queue(maxsize=queue_size)
             for s in ("volume", "wrench", "pose", "estimate", "event")
@@ -69,7 +81,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ producers (any thread)
     def _put(self, stream: str, item: Any) -> bool:
-        if self._closing.is_set():
+        if self._closing.is_set() or self.write_error is not None:
             with self._lock:
                 self._counts[stream]["dropped"] += 1
             return False
@@ -98,7 +110,7 @@ class Recorder:
         return self._put("event", (t_ns, kind, detail))
 
     def put_estimate(self, header: dict, t_recv_ns: int) -> bool:
-        """An `estimate` message's header (DESIGN.md, Bus) and when this process received it."""
+        """An `estimate` message's header (docs/design.md, The bus) and when this process received it."""
         return self._put("estimate", (header, t_recv_ns))
 
     @property
@@ -229,8 +241,22 @@ class Recorder:
             while self._process(time.monotonic_ns()):
                 pass
             self._process(None)
+        except WriteError as e:
+            self._write_failed(e)
         except BaseException as e:  # the file is closed with status aborted by close()
             self.error = e
+
+    def _write_failed(self, e: WriteError) -> None:
+        """The first write error: nothing more goes to the writer; whoever listens is told."""
+        self.error = e
+        self.write_error = e.reason  # producers are refused from here on
+        if self.on_error is not None:  # first: the session stops the motion in there
+            try:
+                self.on_error(e)
+            except Exception:  # the listener's failure must not hide the write error
+                pass
+        for stream in self._queues:  # what was queued will never be written
+            self._drain(stream)
 
     def close(self, status: str = "complete") -> dict:
         """Write every sample already received, then close the file with `status`."""
@@ -240,13 +266,24 @@ class Recorder:
             self._thread.join()
             self._thread = None
         try:  # what a producer slipped in while closing began, or all of it if never started
-            while self._process(None):
+            while self.write_error is None and self._process(None):
                 pass
+        except WriteError as e:
+            self._write_failed(e)
         except BaseException as e:
             self.error = e
-        if self.error is not None and status == "complete":
+        if self.write_error is not None:
+            if not status.startswith("aborted: write error"):
+                status = f"aborted: write error: {self.write_error}"
+        elif self.error is not None and status == "complete":
             status = f"aborted: recorder error: {self.error}"
         counters = self.counters
+        if self.write_error is not None:  # count what the file keeps, not what was handed over
+            kept = self.writer.kept_rows()
+            for stream, c in counters.items():
+                if stream in kept and "written" in c:
+                    c["lost"] = max(0, c["received"] - c["rejected"] - kept[stream])
+                    c["written"] = kept[stream]
         self.writer.close(status, counters)
         return counters
 

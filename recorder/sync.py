@@ -1,4 +1,4 @@
-"""Force labels for OCT volumes (DESIGN.md, Frames and the force label).
+"""Force labels for OCT volumes (docs/design.md, Frames and the tip transform).
 
 A volume's label is the tip-frame force linearly interpolated at the volume's de-jittered time
 between the two wrench samples that bracket it (by their de-jittered `t_ns`). When those samples

@@ -1,7 +1,7 @@
 """Force processing: counts -> SI -> minus bias -> minus tool gravity -> needle-tip frame.
 
 Everything is vectorised over (..., 6) wrench arrays [Fx Fy Fz Tx Ty Tz] (N, N·m) and works for
-one sample too. Frames (DESIGN.md): world (hexapod base, z up) -> platform (pose X Y Z mm, U V W
+one sample too. Frames (docs/design.md): world (hexapod base, z up) -> platform (pose X Y Z mm, U V W
 deg, R = Rx(U)·Ry(V)·Rz(W), rotations about the moving axes) -> sensor (fixed mounting rotation
 and offset from [tool]) -> needle tip.
 

@@ -11,6 +11,12 @@ horizon 0) and predicted force (horizon f > 0, plotted at t + f OCT periods), th
 estimate_limit_n, predict_limit_n} replaces them), the latch (an `event` "stop" latches with its
 detail as the cause, "clear" clears it), and stream health (rates, gaps, estimate latency, skips).
 
+Who may ask: a browser tab on any site can reach a loopback port. Every request (page, assets,
+`/state.json`, the `/ws` handshake) must carry a Host header naming this display, the bind host,
+127.0.0.1, localhost or [::1] with its port (a DNS-rebound name is refused), and an Origin, when it
+has one, of http://<such a host> (another site's websocket or fetch is refused; a client that is not
+a browser sends none). Anything else gets 403 and is counted (health `refused`).
+
 Page protocol (websocket `/ws`): first a {"type": "snapshot", ...} with the whole window, then
 {"type": "update", ...} with the samples since the previous update. Times are seconds since the
 server started (host monotonic clock); `now` is the server's time at sending. Samples are
@@ -115,6 +121,7 @@ class DisplayState:
         self.bus: dict[str, Any] = {"gaps": {}, "malformed": 0}
         self.client_drops = 0
         self.clients = 0
+        self.refused = 0  # requests refused for their Host or Origin (DisplayServer)
 
     def _t(self, t_ns: int) -> float:
         return (int(t_ns) - self.epoch_ns) / 1e9
@@ -210,6 +217,7 @@ class DisplayState:
                 "no_force": self.no_force,
                 "client_drops": self.client_drops,
                 "clients": self.clients,
+                "refused": self.refused,
             },
             "last": {
                 "measured": self.measured.last(),
@@ -292,6 +300,33 @@ def _static(name: str) -> bytes:
     return resources.files("rig").joinpath("display_static", name).read_bytes()
 
 
+def allowed_hosts(bind_host: str, port: int) -> frozenset[str]:
+    """The Host header values of this display (lower case): its names with the port."""
+    names = {bind_host, "127.0.0.1", "localhost", "::1"}
+    out = set()
+    for name in names:
+        h = f"[{name}]" if ":" in name else name
+        out.add(f"{h}:{port}".lower())
+        if port == 80:  # a browser leaves out the default port
+            out.add(h.lower())
+    return frozenset(out)
+
+
+def refusal(headers, hosts: frozenset[str]) -> str | None:
+    """Why a request with these headers is refused (None: it is this display's own)."""
+    host = headers.get_all("Host")
+    if len(host) != 1 or host[0].strip().lower() not in hosts:
+        return f"Host {', '.join(host) or '(none)'} is not this display"
+    origin = headers.get_all("Origin")
+    if len(origin) > 1:
+        return "more than one Origin"
+    if origin:
+        o = origin[0].strip().lower()
+        if not (o.startswith("http://") and o[len("http://") :] in hosts):
+            return f"Origin {origin[0]} is not this display"
+    return None
+
+
 class DisplayServer:
     """The web display: static page + websocket `/ws` on one loopback HTTP port.
 
@@ -321,6 +356,8 @@ class DisplayServer:
         self.update_hz = float(update_hz)
         self.max_client_buffer = int(max_client_buffer)
         self.updates_sent = 0
+        self.refused = 0  # requests refused for their Host or Origin
+        self._hosts: frozenset[str] = frozenset()
         self._feed: BusFeed | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -352,6 +389,11 @@ class DisplayServer:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        why = refusal(request.headers, self._hosts)
+        if why is not None:
+            self.refused += 1
+            self.state.refused = self.refused
+            return connection.respond(403, f"forbidden: {why}\n")
         path = request.path.split("?", 1)[0]
         if path == "/ws":
             return None
@@ -391,7 +433,9 @@ class DisplayServer:
             max_size=1 << 16,
         ) as server:
             port = server.sockets[0].getsockname()[1]
-            self.url = f"http://{self.host}:{port}/"
+            self._hosts = allowed_hosts(self.host, port)
+            shown = f"[{self.host}]" if ":" in self.host else self.host
+            self.url = f"http://{shown}:{port}/"
             self._ready.set()
             period = 1.0 / self.update_hz
             while not self._closing.is_set():

@@ -1,4 +1,4 @@
-"""The one latched stop path of the rig (DESIGN.md, Safety).
+"""The one latched stop path of the rig (docs/design.md, The safety path).
 
 Every cause (measured force over its limit, estimated or predicted force over its limit, a stale
 stream, a hexapod error, the operator) goes through `StopLatch.trip`, which writes the hexapod's
@@ -25,6 +25,7 @@ FORCE_LIMIT = "force limit"
 ESTIMATE_LIMIT = "estimate limit"
 PREDICT_LIMIT = "predicted force limit"
 STALE_WRENCH = "stale wrench stream"
+WRENCH_FAULT = "wrench stream fault"  # repeated implausible sequence numbers from the force sensor
 STALE_VOLUME = "stale volume stream"
 STALE_ESTIMATE = "stale estimate stream"
 HEXAPOD_ERROR = "hexapod error"
@@ -146,6 +147,12 @@ class ForceLimitMonitor:
     is along the needle, the orientation does not change) and applies the tip transform;
     tip_force_magnitude() reads the result. downstream(sample, wrench6, tip3, force_n) runs
     after the check (recording, publishing) with copies it may keep, so it never delays the stop.
+
+    A force that is not a finite number (NaN compares false with everything, so `f > limit` alone
+    would pass it) and a record the chain cannot process are trips too: the force is unknown.
+    `on_stream_fault` is the sensor's fault listener (ForceSensor.add_fault_listener): a fault
+    report with `stop` set (repeated implausible sequence numbers: the records cannot be trusted
+    to be the box's) trips WRENCH_FAULT.
     """
 
     def __init__(
@@ -168,6 +175,8 @@ class ForceLimitMonitor:
         self.samples = 0
         self.processed = 0  # samples fully handled, downstream included
         self.over_limit = 0
+        self.non_finite = 0
+        self.stream_faults = 0
         self.errors = 0
         self.last_error: Exception | None = None
 
@@ -179,16 +188,28 @@ class ForceLimitMonitor:
         try:
             comp, tip = chain.process_one(sample.wrench)
             f = chain.tip_force_magnitude()
-        except Exception as e:  # a bad record must not kill the receive thread
+        except Exception as e:  # a bad record must not kill the receive thread, nor pass
             self.errors += 1
             self.last_error = e
-            return
-        if f > self.limit_n:
-            self.over_limit += 1
             if self.armed and not self.latch.is_set():
                 self.latch.trip(
                     FORCE_LIMIT,
-                    f"|F_tip| = {f:.4f} N > limit {self.limit_n:.4f} N at "
+                    f"force check failed ({type(e).__name__}: {e}) at ft_sequence "
+                    f"{getattr(sample, 'ft_sequence', '?')}: the force is unknown",
+                    getattr(sample, "t_ns", None),
+                )
+            self.processed += 1
+            return
+        if not f <= self.limit_n:  # over the limit, or NaN (never "not over")
+            self.over_limit += 1
+            finite = math.isfinite(f)
+            if not finite:
+                self.non_finite += 1
+            if self.armed and not self.latch.is_set():
+                what = f"{f:.4f} N > limit" if finite else f"{f} N (non-finite), limit"
+                self.latch.trip(
+                    FORCE_LIMIT,
+                    f"|F_tip| = {what} {self.limit_n:.4f} N at "
                     f"ft_sequence {sample.ft_sequence} (rdt_sequence {sample.rdt_sequence})",
                     sample.t_ns,
                 )
@@ -209,6 +230,12 @@ class ForceLimitMonitor:
         """Wait until `count` samples have been fully handled (e.g. the one that tripped)."""
         return _wait_until(lambda: self.processed >= count, timeout)
 
+    def on_stream_fault(self, info: dict) -> None:
+        """The force sensor's fault listener (its receive thread): a stop report trips."""
+        self.stream_faults += 1
+        if info.get("stop") and self.armed and not self.latch.is_set():
+            self.latch.trip(WRENCH_FAULT, str(info.get("detail", info)), info.get("t_ns"))
+
 
 # --- stale streams ----------------------------------------------------------------------------
 
@@ -226,11 +253,13 @@ class Watchdog:
     """A thread with a short tick that trips the latch when a watched stream goes quiet.
 
     A stream is watched from its first sample after arm() (a stream that never started is a
-    connection problem, reported by the session, not a stall); `seen(name)` is cheap enough to
-    call from every receive thread. Silence is only counted while this process was listening:
-    when the watchdog's own tick comes late (this process was stalled, e.g. a long GIL hold),
-    every stream gets its full timeout again from the end of that stall, so our own hiccup is
-    never blamed on a device.
+    connection problem, reported by the session, not a stall), or, when it was already seen
+    before arm(), from the arm time: a stream that goes quiet right at arm() still trips.
+    `seen(name)` is cheap enough to call from every receive thread. Silence is only counted
+    while this process was listening: when the watchdog's own tick comes late (this process was
+    stalled, e.g. a long GIL hold), every stream gets its full timeout again from the end of
+    that stall, so our own hiccup is never blamed on a device. That grace is given once per
+    twice the longest timeout: late ticks that never end cannot keep a quiet stream from tripping.
     """
 
     def __init__(self, latch: StopLatch, tick_s: float = 0.005, stall_ticks: int = 4):
@@ -242,6 +271,7 @@ class Watchdog:
         self._thread: threading.Thread | None = None
         self._last_check: int | None = None
         self._listening_since = 0
+        self._forgiven_at: int | None = None
         self.own_stalls = 0
 
     def watch(self, name: str, cause: str, period_s: float, periods: int) -> Callable[..., None]:
@@ -259,11 +289,13 @@ class Watchdog:
     def seen(self, name: str, t_ns: int | None = None) -> None:
         self._streams[name].last_ns = time.monotonic_ns() if t_ns is None else t_ns
 
-    def arm(self, *names: str) -> None:
-        """Start judging these streams (all when none named) from their next sample."""
+    def arm(self, *names: str, now_ns: int | None = None) -> None:
+        """Start judging these streams (all when none named): one already seen gets its full
+        timeout from now (now_ns), one never seen is judged from its first sample."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
         for n in names or tuple(self._streams):
             s = self._streams[n]
-            s.last_ns = None
+            s.last_ns = None if s.last_ns is None else now
             s.armed = True
 
     def disarm(self, *names: str) -> None:
@@ -274,8 +306,14 @@ class Watchdog:
         now = time.monotonic_ns() if now_ns is None else now_ns
         last_check, self._last_check = self._last_check, now
         if last_check is not None and now - last_check > self._stall_ns:
-            self._listening_since = now  # we were not listening: restart every window
             self.own_stalls += 1
+            # We were not listening: restart every window, but only for an isolated stall. A
+            # process whose ticks keep coming late would otherwise restart them forever and
+            # never trip; within 2x the longest timeout of the last forgiven stall, no new grace.
+            window = 2 * max((s.timeout_ns for s in self._streams.values()), default=0)
+            if self._forgiven_at is None or now - self._forgiven_at > window:
+                self._listening_since = now
+                self._forgiven_at = now
         for s in list(self._streams.values()):
             last = s.last_ns
             if not s.armed or last is None:

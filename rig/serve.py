@@ -19,10 +19,20 @@ Estimator protocol (duck-typed; the real one is `inference.runtime.StreamingEsti
 
 Only the last `history` volumes of a drained batch are pushed: older ones would leave the window
 before the estimate and cannot change them (they still count as received and skipped).
+
+Input never stops the service: the volume subscriber checks every message (rig.bus
+decode_message: exact part count, header fields and types, dtype, shape, payload length) and,
+given `volume_shape`/`volume_dtype` (`rig serve` passes `[oct] shape`, uint16), refuses any other
+volume shape or dtype before the estimator sees it, with each message part bounded to one
+volume's size. A volume the estimator itself refuses (its push or the estimate raises, or the
+estimate is not finite) is dropped and its window reset. Rejects are counted by reason
+(`rejected` in the stats and the status lines; one log line per second at most, with the number
+of others since).
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -32,7 +42,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rig.bus import Publisher, Subscriber, estimate_header
+from rig.bus import MAX_HEADER_BYTES, Publisher, Subscriber, estimate_header
+
+VOLUME_DTYPE = np.dtype("<u2")  # what drivers.oct delivers and rig.session publishes
+REJECT_LOG_INTERVAL_S = 1.0
 
 
 class Estimator(Protocol):
@@ -60,6 +73,8 @@ class EstimateService:
 
     `bus_in` is an endpoint to connect to (or a ready Subscriber on the `volume` topic); `bus_out`
     an endpoint to bind (or a ready Publisher). `rcvhwm` bounds the volumes queued in ZeroMQ.
+    `volume_shape` (and `volume_dtype`, default uint16) is the only volume accepted; None takes
+    any shape the header and payload agree on.
     """
 
     def __init__(
@@ -71,6 +86,8 @@ class EstimateService:
         rcvhwm: int = 8,
         hwm: int = 1000,
         log: Callable[[str], None] | None = None,
+        volume_shape: tuple[int, ...] | None = None,
+        volume_dtype: Any = None,
     ):
         for name in ("model_name", "history", "horizon", "push", "ready", "estimate"):
             if not hasattr(estimator, name):
@@ -84,7 +101,23 @@ class EstimateService:
         self._drain_cap = 100_000  # bounds one iteration's drain if the publisher outruns it
         self._own_in = isinstance(bus_in, str)
         self._own_out = isinstance(bus_out, str)
-        self.sub = Subscriber(bus_in, ["volume"], hwm=self.rcvhwm) if self._own_in else bus_in
+        self.volume_shape = None if volume_shape is None else tuple(int(n) for n in volume_shape)
+        self.volume_dtype = np.dtype(volume_dtype if volume_dtype is not None else VOLUME_DTYPE)
+        expect, max_part = None, None
+        if self.volume_shape is not None:
+            expect = {"volume": (self.volume_shape, self.volume_dtype)}
+            volume_bytes = (
+                int(np.prod(self.volume_shape, dtype=np.int64)) * self.volume_dtype.itemsize
+            )
+            max_part = max(volume_bytes, MAX_HEADER_BYTES) + 1024
+        if self._own_in:
+            self.sub = Subscriber(
+                bus_in, ["volume"], hwm=self.rcvhwm, expect=expect, max_msg_bytes=max_part
+            )
+        else:
+            self.sub = bus_in
+            if expect is not None:
+                self.sub.expect.update(expect)
         self.pub = Publisher(bus_out, hwm=hwm) if self._own_out else bus_out
         self.status_interval_s = float(status_interval_s)
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -98,6 +131,11 @@ class EstimateService:
         self.compute_ns: deque[int] = deque(maxlen=4096)
         self.latency_ns: deque[int] = deque(maxlen=4096)
         self._interval: dict[str, Any] = self._new_interval()
+        self.refused = 0  # volumes the estimator refused (push or estimate raised, non-finite)
+        self.last_reject: str | None = None
+        self._reject_logged_t = -float("inf")
+        self._reject_logged_n = 0
+        self._sub_rejects_seen = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -106,10 +144,45 @@ class EstimateService:
     def _new_interval() -> dict[str, Any]:
         return {"t0": time.monotonic(), "volumes": 0, "estimates": 0, "skipped": 0, "lat": []}
 
+    @property
+    def rejects(self) -> dict[str, int]:
+        """Rejected volume messages by reason: the subscriber's (rig.bus REJECT_REASONS) and
+        `estimator` (its push or estimate raised, or the estimate was not finite)."""
+        out = dict(getattr(self.sub, "rejects", {}))
+        if self.refused:
+            out["estimator"] = self.refused
+        return out
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.rejects.values())
+
+    def _note_rejects(self) -> None:
+        """One log line per REJECT_LOG_INTERVAL_S at most, with the count since the last one."""
+        seen = getattr(self.sub, "malformed", 0)
+        if seen != self._sub_rejects_seen:
+            self._sub_rejects_seen = seen
+            self.last_reject = getattr(self.sub, "last_error", None)
+        n = self.rejected
+        if n == self._reject_logged_n:
+            return
+        now = time.monotonic()
+        if now - self._reject_logged_t < REJECT_LOG_INTERVAL_S:
+            return
+        new = n - self._reject_logged_n
+        self.log(f"serve: rejected {new} volume message{'s' * (new != 1)} (last: "
+                 f"{self.last_reject}); total {n} {self._reasons_text()}")  # fmt: skip
+        self._reject_logged_t, self._reject_logged_n = now, n
+
+    def _reasons_text(self) -> str:
+        r = self.rejects
+        return "(" + ", ".join(f"{k} {v}" for k, v in sorted(r.items())) + ")" if r else ""
+
     def step(self, timeout_ms: int = 100) -> dict | None:
         """One iteration: wait for volumes, drain, push, estimate once; the estimate header or None."""
         first = self.sub.recv(timeout_ms)
         if first is None:
+            self._note_rejects()
             self._maybe_status()
             return None
         # Only the newest `history` volumes are kept: a bounded window, however far behind we are.
@@ -117,28 +190,48 @@ class EstimateService:
         n = 0
         msg = first
         while msg is not None and n < self._drain_cap:
-            if msg.array is not None:
+            if msg.topic == "volume" and msg.array is not None:
                 batch.append(msg)
                 n += 1
             msg = self.sub.recv(0)
+        self._note_rejects()
         if not n:
             return None
         self.volumes += n
         self._interval["volumes"] += n
         self.max_batch = max(self.max_batch, n)
         self.pending += n
+        pushed = None
         for m in batch:
-            self.estimator.push(m.array, int(m.header["frame_index"]), int(m.header["t_ns"]))
+            try:
+                self.estimator.push(m.array, m.header["frame_index"], m.header["t_ns"])
+            except Exception as e:  # this volume is refused, the service goes on
+                self._refuse(m, e)
+                continue
             self.pushed += 1
+            pushed = m
+        if pushed is None:  # every volume of the batch was refused
+            self._maybe_status()
+            return None
         if not self.estimator.ready():
             # volumes that fill the window are not skipped ones
             self.warmup += self.pending
             self.pending = 0
             self._maybe_status()
             return None
-        newest = batch[-1].header
+        newest = pushed.header
         t0 = time.monotonic_ns()
-        force = float(self.estimator.estimate())
+        try:
+            force = float(self.estimator.estimate())
+            if not math.isfinite(force):
+                raise ValueError(f"estimate {force} is not a finite force")
+        except Exception as e:  # the newest window is refused (its volume counted), not the service
+            self._refuse(pushed, e)
+            self.skipped += self.pending
+            self._interval["skipped"] += self.pending
+            self.pending = 0
+            self._maybe_status()
+            return None
         t1 = time.monotonic_ns()
         skipped = self.pending - 1
         self.pending = 0
@@ -167,6 +260,18 @@ class EstimateService:
         self._maybe_status()
         return sent
 
+    def _refuse(self, m, e: Exception) -> None:
+        self.refused += 1
+        self.pending -= 1  # neither estimated nor skipped: counted in rejected
+        self.last_reject = (
+            f"frame_index {m.header.get('frame_index')}: estimator refused it "
+            f"({type(e).__name__}: {str(e)[:120]})"
+        )
+        reset = getattr(self.estimator, "reset", None)
+        if callable(reset):  # a failed push may leave a half-updated window
+            reset()
+        self._note_rejects()
+
     def stats(self) -> dict:
         return {
             "model": self.estimator.model_name,
@@ -174,7 +279,9 @@ class EstimateService:
             "estimates": self.seq,
             "skipped": self.skipped,
             "warmup": self.warmup,
+            "rejected": self.rejects,
             "gaps": self.sub.gaps.get("volume", 0),
+            "reconnects": getattr(self.sub, "reconnects", 0),  # a part over one volume's size
             "max_batch": self.max_batch,
             "latency_ms": percentiles_ms(self.latency_ns),
             "compute_ms": percentiles_ms(self.compute_ns),
@@ -188,7 +295,9 @@ class EstimateService:
         return (
             f"serve [{self.estimator.model_name}]: volumes {iv['volumes'] / dt:.1f} Hz, "
             f"estimates {iv['estimates'] / dt:.1f} Hz, skipped {iv['skipped']} "
-            f"(total {self.skipped}), gaps {self.sub.gaps.get('volume', 0)}, {lat_txt}"
+            f"(total {self.skipped}), gaps {self.sub.gaps.get('volume', 0)}, "
+            f"rejected {self.rejected}{' ' if self.rejected else ''}{self._reasons_text()}, "
+            f"{lat_txt}"
         )
 
     def _maybe_status(self) -> None:

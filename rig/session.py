@@ -401,6 +401,8 @@ class Session:
             self.say(f"force sensor: connecting to {where} ({ft['transport']})")
             self.sensor = ForceSensor.from_config(ft.to_dict() if hasattr(ft, "to_dict") else ft)
             self.sensor.add_listener(self.monitor)
+            # repeated implausible sequence numbers: the records may not be the box's, a stop
+            self.sensor.add_fault_listener(self.monitor.on_stream_fault)
             self.sensor.start()
         else:
             self.say(
@@ -664,6 +666,7 @@ class Session:
         from rig import trajectory as tr
 
         cfg = self.cfg
+        self._check_space(plan)
         above = self._pose_above(plan)
         self.hexapod.set_velocity(cfg["hexapod"]["max_velocity"])
         self._move_and_wait(above)
@@ -698,6 +701,7 @@ class Session:
             writer,
             wrench_period_ns=1e9 / cfg["ftsensor"]["rate_hz"],
             queue_size=r["queue_size"],
+            on_error=lambda e: self.latch.trip("write error", str(e)),  # a full disk stops motion
         )
         rec.start()
         if self.monitor is not None:
@@ -747,8 +751,28 @@ class Session:
                 self.hexapod._hx.stop_now()  # a MOV may have raced the trip: stop once more
             self._settle()
             status = self._stopped_status()
+        if rec.write_error is not None:  # the disk failed; the recorder's trip stopped the motion
+            status = f"aborted: write error: {rec.write_error}"
         self._finish(result, status)
+        if rec.write_error is not None:  # (also when it failed only while closing)
+            result.status = writer.status
+            self.failure = f"write error on {path}: motion stopped; {writer.outcome}"
         return result
+
+    def _check_space(self, plan: ExperimentPlan) -> None:
+        """Refuse an experiment whose file would not fit on the disk (before it moves)."""
+        from recorder.writer import check_free_space, expected_bytes
+
+        cfg = self.cfg
+        need = expected_bytes(
+            plan.duration_s, tuple(cfg["oct"]["shape"]), cfg["oct"]["rate_hz"],
+            cfg["ftsensor"]["rate_hz"] if self.has_sensor else 0.0, cfg["hexapod"]["pose_rate_hz"],
+        )  # fmt: skip
+        try:
+            check_free_space(self.out_dir, need, f"experiment {plan.index} ({plan.duration_s:g} s)")
+        except OSError as e:
+            self.failure = str(e)
+            raise SessionError(str(e)) from None
 
     def _settle(self) -> None:
         """Let the trip's own records reach the file before it closes: the stop event, and
@@ -883,6 +907,8 @@ class Session:
     # ------------------------------------------------------------------ the whole run
     def run(self, progress_factory: Callable[[ExperimentPlan], Any] | None = None):
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.plans:  # the first experiment must fit before anything connects
+            self._check_space(self.plans[0])
         try:
             self.connect()
             self.prepare()
@@ -898,13 +924,22 @@ class Session:
                     if progress is not None and hasattr(progress, "close"):
                         progress.close()
                 self.results.append(result)
-                if self.latch.is_set():
-                    if not self._handle_trip():
-                        for p in self.plans[i + 1 :]:
-                            self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
-                        break
-                else:
-                    self.retract()
+                try:
+                    if self.latch.is_set():
+                        go_on = self._handle_trip()
+                    else:
+                        self.retract()
+                        go_on = True
+                except _Tripped:  # stopped again while backing out (a dead estimator's stream
+                    # stays stale): the latch stays set and the session ends stopped, not aborted
+                    trip = self.latch.tripped
+                    self.say(f"[bold red]STOP[/] while retracting: {trip.cause}: {trip.detail}; "
+                             "the latch stays set")  # fmt: skip
+                    go_on = False
+                if not go_on:
+                    for p in self.plans[i + 1 :]:
+                        self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
+                    break
         except KeyboardInterrupt:
             self.interrupted = True
             if self.latch is not None:
@@ -1215,6 +1250,21 @@ def session_id_now() -> str:
     return _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
 
 
+class SessionIdError(ValueError):
+    """A --session-id that is no plain folder name (it could write outside --out)."""
+
+    exit_code = 2  # rig.cli: a usage error, refused before anything connects
+
+
+def check_session_id(session_id: str) -> str:
+    if session_id in (".", "..") or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", session_id):
+        raise SessionIdError(
+            f"--session-id {session_id!r}: must be a plain folder name under --out (1 to 64 "
+            "letters, digits, '-', '_' or '.'; not '.' or '..')"
+        )
+    return session_id
+
+
 # --- `rig session` --------------------------------------------------------------------------------
 
 
@@ -1229,6 +1279,8 @@ def load_config(opts: SessionOptions):
         overrides.setdefault("safety", {})["force_limit_n"] = float(opts.force_limit_n)
     if opts.no_sensor:
         overrides.setdefault("session", {})["force_sensor"] = False
+    if opts.session_id is not None:
+        check_session_id(opts.session_id)
     cfg = load(opts.config_path, overrides or None)
     if not cfg["session"]["force_sensor"] and opts.estimate is None:
         from rig.config import ConfigError

@@ -1,18 +1,19 @@
-"""Small synthetic experiment files (DESIGN.md schema 1, the parts the models read) for the model,
-training and evaluation tests.
+"""Small synthetic experiment files (schema 1, docs/design.md) for the model, training and
+evaluation tests.
 
 A surface dip whose depth follows a known force signal (the label): force -> indentation ->
 OCT volume rendered by the mock OCT (`mocks.oct.render`, phantom material). Should that renderer be
 unavailable, a small built-in phantom (bright surface peak, attenuation, speckle, noise floor)
-stands in. The lead will switch the fixture to a recorded mock session.
+stands in.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
+
+from recorder.writer import ExperimentWriter
 
 SHAPE = (32, 32, 430)
 SURFACE_Z = 150  # depth sample of the flat surface
@@ -53,23 +54,30 @@ def render_builtin(force: float, rng: np.random.Generator, shape=SHAPE) -> np.nd
 
 
 def write_experiment(path: Path, n: int = 40, seed: int = 0, invalid=()) -> Path:
-    """An experiment file of `n` volumes; labels at the indices in `invalid` are marked invalid."""
+    """An experiment file of `n` volumes; labels at the indices in `invalid` are marked invalid.
+
+    Written by the recorder's own writer, so it is a whole schema-1 file (no wrench or pose rows:
+    the models read volumes and labels only) that the reader accepts as any recorded one.
+    """
     rng = np.random.default_rng(seed)
     force = force_signal(n, seed)
     valid = np.ones(n, dtype=bool)
     valid[list(invalid)] = False
-    with h5py.File(path, "w") as f:
-        f.attrs["schema"] = 1
-        f.attrs["experiment_index"] = seed
-        f.attrs["status"] = "complete"
-        vol = f.create_dataset("oct/volume", (n, *SHAPE), dtype="uint16", chunks=(1, *SHAPE))
-        for i in range(n):
-            vol[i] = render(float(force[i]), rng, seed)
-        f["oct/t_ns"] = np.arange(n, dtype=np.int64) * 16_666_667
-        f["oct/frame_index"] = np.arange(n, dtype=np.int64)
-        f["label/force"] = np.where(valid, force, np.nan).astype(np.float32)
-        f["label/force"].attrs["units"] = "N"
-        f["label/valid"] = valid
+    w = ExperimentWriter(
+        path,
+        session_id="model-data",
+        experiment_index=seed,
+        rig_config_text="",
+        trajectory_json="{}",
+        software_version="test",
+        volume_shape=SHAPE,
+    )
+    for i in range(n):
+        t_ns = i * 16_666_667
+        w.append_volume(i, t_ns, t_ns, render(float(force[i]), rng, seed))
+        f = float(force[i]) if valid[i] else float("nan")
+        w.append_label(f, (0.0, 0.0, f), bool(valid[i]))
+    w.close("complete")
     return path
 
 

@@ -7,8 +7,12 @@ volume handed over, so a test can SIGKILL it and check what the file kept.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -55,6 +59,44 @@ def make_writer(path, **kw):
     )
     args.update(kw)
     return ExperimentWriter(path, **args)
+
+
+def record(path, n_volumes: int, flush_every: int = 8, shape=SHAPE, **kw) -> None:
+    """A closed file as a session writes it: volume i full of i + 1, 8 wrench rows per volume,
+    flushed every `flush_every` volumes (so early chunks and index blocks land early in it)."""
+    w = make_writer(path, volume_shape=shape, **kw)
+    t0 = 10**12
+    for i in range(n_volumes):
+        t = t0 + i * 16_666_667
+        w.append_volume(i, t, t + 3_000_000, np.full(shape, i + 1, np.uint16))
+        w.append_label(0.01 * i, [0.0, 0.0, 0.01 * i], True)
+        k = 8 * i + np.arange(8)
+        w.append_wrenches(t0 + k * 2_000_000, t0 + k * 2_000_000 + 500_000, k, k, [0] * 8,
+                          np.zeros((8, 6), int), np.zeros((8, 6)), np.zeros((8, 3)))  # fmt: skip
+        if (i + 1) % flush_every == 0:
+            w.flush()
+    w.close("complete")
+
+
+@contextlib.contextmanager
+def small_filesystem(folder: Path, size_mb: int):
+    """A real file system of `size_mb` at `folder` (tmpfs; root only): yields True when it is
+    mounted, False when this machine cannot mount (the caller then limits file sizes with
+    RLIMIT_FSIZE instead, a real limit of the kernel's too)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        yield False
+        return
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(folder)],
+                       capture_output=True, text=True)  # fmt: skip
+    if r.returncode != 0:
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        if subprocess.run(["umount", str(folder)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(folder)], capture_output=True)
 
 
 def main(path: str) -> None:

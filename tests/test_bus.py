@@ -183,12 +183,14 @@ def test_a_payload_that_disagrees_with_its_header_is_counted_as_malformed():
     ep = f"inproc://bus-bad-{next(_inproc)}"
     with Publisher(ep) as pub, Subscriber(ep, ["pose"]) as sub:
         bus.connect(pub, sub)
-        pub._sock.send_multipart([b"pose", b'{"seq":0,"dtype":"<f8","shape":[6]}', b"\0" * 8])
+        pub._sock.send_multipart(
+            [b"pose", b'{"seq":0,"t_ns":1,"dtype":"<f8","shape":[6]}', b"\0" * 8]
+        )
         pub.publish("pose", {"t_ns": 1}, np.ones(6))
         msg = sub.recv(1000)
         assert msg.header["t_ns"] == 1
         assert sub.malformed == 1
-        assert "needs 48" in sub._last_error
+        assert "needs 48" in sub.last_error and sub.rejects == {"payload_size": 1}
 
 
 def test_helpers_refuse_bad_values_naming_the_field():
@@ -208,3 +210,21 @@ def test_numpy_scalars_in_headers_are_sent_as_json_numbers():
             "volume", {"frame_index": np.int64(5), "t_ns": np.int64(9)}, np.zeros(3, np.uint16)
         )
         assert sub.recv(1000).header["frame_index"] == 5
+
+
+def test_a_volume_needs_exactly_its_three_parts():
+    """[topic, header, payload]: a 5-part (or 2-part) message is no volume, however good its
+    first three parts are."""
+    ep = f"inproc://bus-parts-{next(_inproc)}"
+    with Publisher(ep) as pub, Subscriber(ep, ["volume", "event"]) as sub:
+        bus.connect(pub, sub)
+        head = b'{"t_ns":1,"frame_index":3,"dtype":"<u2","shape":[2]}'
+        pub._sock.send_multipart([b"volume", head, b"\0" * 4, b"extra", b"parts"])
+        assert sub.recv(500) is None
+        assert sub.rejects == {"parts": 1} and "5 parts, must be 3" in sub.last_error
+        pub._sock.send_multipart([b"volume", b'{"t_ns":1,"frame_index":3}'])
+        pub._sock.send_multipart([b"event", b'{"t_ns":1,"kind":"stop","detail":""}', b"x"])
+        pub.publish("volume", bus.volume_header(4, 2), np.zeros(2, np.uint16))
+        msg = sub.recv(1000)
+        assert msg.header["frame_index"] == 4 and sub.recv(50) is None
+        assert sub.rejects == {"parts": 3} and sub.received == {"volume": 1}

@@ -6,10 +6,13 @@ The page is driven with the Chrome DevTools protocol over a websocket. Chromium 
 
 from __future__ import annotations
 
+import base64
 import contextlib
+import http.client
 import json
 import os
 import shutil
+import socket
 import subprocess
 import tempfile
 import threading
@@ -18,6 +21,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
 from rig import bus
@@ -150,6 +154,94 @@ def test_websocket_sends_a_snapshot_then_updates_at_the_configured_rate(live):
     assert all(u["type"] == "update" for u in updates)
     assert any(u["m"] and u["m"][-1][1] == 0.3 for u in updates)
     assert elapsed > 12 / server.update_hz * 0.5  # paced, not a flood
+
+
+# --- who may ask: Host and Origin (DNS rebinding, cross-site websocket hijacking) -------------
+
+
+def get(port: int, path: str, headers: dict[str, str]) -> tuple[int, bytes]:
+    """One GET through a real socket to the display, with exactly these Host/Origin headers."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        conn.request("GET", path, headers=headers)
+        r = conn.getresponse()
+        return r.status, r.read()
+    finally:
+        conn.close()
+
+
+def port_of(url: str) -> int:
+    return int(url.rstrip("/").rsplit(":", 1)[1])
+
+
+def test_state_is_refused_to_a_host_name_that_is_not_the_display(live):
+    server, url, session, _ = live
+    port = port_of(url)
+    # a page on evil.example whose name was rebound to 127.0.0.1 sends its own name as Host
+    for host in ("evil.example:8050", f"evil.example:{port}", f"127.0.0.1:{port + 1}", "127.0.0.1"):
+        status, body = get(port, "/state.json", {"Host": host})
+        assert status == 403, (host, status)
+        assert b"counts" not in body
+    assert server.refused == 4
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}", f"LOCALHOST:{port}"):
+        status, body = get(port, "/state.json", {"Host": host})
+        assert status == 200, (host, status)
+        assert json.loads(body)["health"]["refused"] == 4  # counted, and shown
+
+
+def test_a_request_from_another_site_is_refused_even_with_the_right_host(live):
+    server, url, _, _ = live
+    port = port_of(url)
+    host = {"Host": f"127.0.0.1:{port}"}
+    for origin in ("http://evil.example", f"http://evil.example:{port}", "null",
+                   f"https://127.0.0.1:{port}", f"http://127.0.0.1:{port + 1}"):  # fmt: skip
+        assert get(port, "/state.json", {**host, "Origin": origin})[0] == 403, origin
+        assert get(port, "/", {**host, "Origin": origin})[0] == 403, origin
+    assert server.refused == 10
+    assert get(port, "/state.json", {**host, "Origin": f"http://127.0.0.1:{port}"})[0] == 200
+    assert get(port, "/state.json", {**host, "Origin": f"http://localhost:{port}"})[0] == 200
+
+
+def test_a_websocket_from_another_origin_is_refused_and_from_the_page_works(live):
+    server, url, session, _ = live
+    port = port_of(url)
+    ws_url = url.replace("http", "ws") + "ws"
+    for origin in ("http://evil.example", "null"):
+        with pytest.raises(InvalidStatus) as e:
+            ws_connect(ws_url, origin=origin, open_timeout=5)
+        assert e.value.response.status_code == 403
+    assert server.refused == 2
+    with ws_connect(ws_url, origin=f"http://127.0.0.1:{port}", open_timeout=5) as ws:
+        first = json.loads(ws.recv(timeout=5))
+        assert first["type"] == "snapshot" and first["health"]["refused"] == 2
+        session.publish("wrench", bus.wrench_header(time.monotonic_ns(), 1, 0, [0, 0, 0.3]))
+        for _ in range(50):
+            update = json.loads(ws.recv(timeout=5))
+            if update["m"]:
+                break
+        assert update["m"][-1][1] == 0.3  # the page's own origin gets the live feed
+
+
+def handshake(port: int, host: str) -> int:
+    """The status of a raw websocket upgrade on /ws with this Host (and no Origin)."""
+    key = base64.b64encode(os.urandom(16)).decode()
+    request = (
+        f"GET /ws HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(request.encode())
+        status_line = sock.makefile("rb").readline().decode()
+    return int(status_line.split()[1])
+
+
+def test_a_websocket_with_a_rebound_host_name_is_refused(live):
+    server, url, _, _ = live
+    port = port_of(url)
+    assert handshake(port, "evil.example:8050") == 403
+    assert handshake(port, f"evil.example:{port}") == 403
+    assert server.refused == 2
+    assert handshake(port, f"127.0.0.1:{port}") == 101
 
 
 # --- the page in headless Chromium -----------------------------------------------------------

@@ -7,10 +7,13 @@ The checkpoint is the resnet2d-s trained on the recorded mock session of tests/c
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -137,8 +140,9 @@ def test_a_sensorless_session_without_estimate_protection_is_refused_before_any_
            "--out", str(tmp_path / "runs"), "--quiet", *args, *estimate]  # fmt: skip
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stdout + p.stderr
-    assert "refused before any motion" in p.stdout and "session.force_sensor" in p.stdout
-    assert named in p.stdout
+    # rig.cli's one line on stderr: `rig session: config error: session.force_sensor = ...`
+    assert p.stderr.startswith("rig session: ") and p.stderr.count("\n") == 1, p.stderr
+    assert "session.force_sensor" in p.stderr and named in p.stderr
     assert "mock rig: {" not in p.stdout  # refused before the mock rig (or anything) started
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("*.h5"))
 
@@ -181,3 +185,71 @@ def test_a_stale_estimate_stream_stops_the_session(mock_rig, tmp_path):
     mock_rig.truth.flush()
     t = open_truth(mock_rig.truth_path)
     assert "#24" in {c.decode() if isinstance(c, bytes) else c for c in t["hexapod/command"]}
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the processes whose parent is `pid` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid:
+            out.append((int(entry.name), cmdline))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_a_session_stops_cleanly_when_its_estimator_is_killed(tmp_path):
+    """`rig serve` (the session's child) dies by SIGKILL mid-experiment: with estimate_stop the
+    stale estimate stream stops the hexapod (#24), the experiment is closed with that status,
+    and the session ends on its own with a summary, exit code 0."""
+    from inference import checkpoint, models
+    from inference.data import Preprocessing
+    from inference.train import TrainConfig, build_checkpoint
+
+    ckpt = tmp_path / "small.pt"  # a random-init resnet2d-s: estimates near 0 N, cheap
+    config = TrainConfig(data=["d"], model="resnet2d-s", out=str(ckpt), p=1)
+    state = models.build("resnet2d-s", history=1).state_dict()
+    checkpoint.save(build_checkpoint(config, state, "depth1", Preprocessing(), [], [], {}), ckpt)
+    cfg = tmp_path / "rig.toml"
+    safety = {"estimate_stop": True, "estimate_stale_periods": 60}  # 1 s without an estimate
+    cfg.write_text(tomli_w.dumps(merged(FAST, NO_LIMIT, EPHEMERAL_BUS, {"safety": safety})))
+    out, truth, sid = tmp_path / "runs", tmp_path / "truth.h5", "killed"
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg),
+           "--experiments", "1", "--duration", "10", "--out", str(out), "--truth", str(truth),
+           "--session-id", sid, "--quiet", "--seed", "5", "--estimate", str(ckpt)]  # fmt: skip
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    exp = out / sid / "exp-000.h5"
+    try:
+        deadline = time.monotonic() + 120
+        while not exp.exists() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert exp.exists(), p.communicate(timeout=30)
+        time.sleep(1.5)  # mid-experiment, estimates streaming
+        serve = [pid for pid, line in _children(p.pid) if " serve --checkpoint " in line]
+        assert len(serve) == 1, _children(p.pid)
+        t_kill = time.monotonic_ns()
+        os.kill(serve[0], signal.SIGKILL)
+        stdout, stderr = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, stdout + stderr
+    assert "estimate-based stop in experiment 000: stale estimate stream" in stdout, stdout
+    with open_experiment(exp) as e:
+        assert e.status == "stopped: stale estimate stream", e.status
+        assert e.n_estimates > 30  # estimates were recorded until the kill
+        stops = [(t, d) for t, k, d in e.events if k == "stop"]
+        assert len(stops) == 1 and "no estimate for" in stops[0][1], stops
+        assert int(e["estimate/t_recv_ns"][-1]) < t_kill  # none after the estimator died
+    t = open_truth(truth)
+    cmds = [c.decode() if isinstance(c, bytes) else c for c in t["hexapod/command"]]
+    stops_at = t["hexapod/t_recv_ns"][[c == "#24" for c in cmds]]
+    assert len(stops_at) >= 1 and stops_at.min() > t_kill  # the stop came after the kill

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 
+import can
 import numpy as np
 import pytest
 
-from drivers.ftsensor import ForceSensor, FTSensorError
+from drivers.ftsensor import ForceSensor, FTSensorError, codec
 from mocks.netft import NetFTMock
 from tests._ftsensor_helpers import Constant, endpoint
 
@@ -131,3 +133,110 @@ def test_no_can_answer_is_a_clear_error():
             s._client.start(timeout_s=0.2)
     finally:
         s.close()
+
+
+# --- a hostile bus: frames and sample numbers that are not the box's live readings ----------
+
+
+class Rogue:
+    """Another node on the bus answering each long-data request to `base` with answer(i)."""
+
+    def __init__(self, channel: str, base: int, answer):
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.base = base
+        self.answer = answer
+        self.answers = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rogue-can", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.02)
+            if msg is None or msg.arbitration_id != self.base or msg.data[:1] != b"\x01":
+                continue
+            for off, data in self.answer(self.answers):
+                self.bus.send(can.Message(arbitration_id=self.base + off, data=data,
+                                          is_extended_id=False))  # fmt: skip
+            self.answers += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.bus.shutdown()
+
+
+def _can_sensor(channel: str, **kw) -> ForceSensor:
+    return ForceSensor(
+        "can", calibration_source="config", can_interface="virtual", can_channel=channel,
+        can_base_id=0x10, rate_hz=200.0, **kw,
+    )  # fmt: skip
+
+
+def test_a_replayed_can_answer_is_a_stall_not_a_live_stream():
+    """The same answer again and again (a frozen box, or a replay) must not feed the force check
+    as if it were live: repeats are counted and not handed on, and the stall opens."""
+    channel = f"replay-{uuid.uuid4().hex[:8]}"
+    frozen = codec.pack_can_long((0, 0, 1000, 0, 0, 0), 0, 4242)
+    rogue = Rogue(channel, 0x10, lambda i: frozen)
+    s = _can_sensor(channel, stale_periods=10)  # 50 ms
+    events: list[dict] = []
+    s.add_stall_listener(events.append)
+    try:
+        out = run(s, 0.5)
+    finally:
+        s.close()
+        rogue.close()
+    assert rogue.answers > 50
+    assert len(out) == 1 and out[0].ft_sequence == 4242  # the first answer, once
+    assert s.counters["repeated_samples"] >= rogue.answers - 2
+    assert [e["kind"] for e in events][:1] == ["stall"]
+
+
+def test_a_can_sample_number_that_steps_back_is_a_fault_and_repeated_faults_stop():
+    channel = f"back-{uuid.uuid4().hex[:8]}"
+
+    def answer(i: int):
+        sample = 500 + i if 20 <= i < 25 else 1000 + 5 * i  # five answers from the past
+        return codec.pack_can_long((0, 0, i, 0, 0, 0), 0, sample)
+
+    rogue = Rogue(channel, 0x10, answer)
+    s = _can_sensor(channel)
+    faults: list[dict] = []
+    s.add_fault_listener(faults.append)
+    try:
+        out = run(s, 0.4)
+    finally:
+        s.close()
+        rogue.close()
+    ft = [x.ft_sequence for x in out]
+    assert len(ft) > 40 and np.all(np.diff(ft) > 0)  # never a step back handed on
+    assert not {500 + i for i in range(20, 25)} & set(ft)
+    assert s.counters["sequence_faults"] == 5
+    assert [f["stop"] for f in faults] == [False, False, True, True, True]
+    assert "behind" in faults[0]["detail"]
+
+
+def test_error_and_remote_frames_with_answer_ids_are_not_taken_as_data():
+    channel = f"frames-{uuid.uuid4().hex[:8]}"
+    s = _can_sensor(channel)  # not started: its thread does not read the bus
+    node = can.Bus(interface="virtual", channel=channel)
+    try:
+        frames = codec.pack_can_long((1, 2, 3, 4, 5, 6), 0, 77)
+        msgs = [can.Message(arbitration_id=0x10 + off, data=d, is_extended_id=False)
+                for off, d in frames]  # fmt: skip
+        msgs.insert(2, can.Message(arbitration_id=0x13, is_remote_frame=True, dlc=8))
+        msgs.insert(
+            4,
+            can.Message(
+                arbitration_id=0x14, is_error_frame=True, data=bytes(8), is_extended_id=False
+            ),
+        )
+        for m in msgs:
+            node.send(m)
+        got = s._client._collect(codec.CAN_LONG_OFFSETS, time.monotonic() + 1.0)
+    finally:
+        node.shutdown()
+        s.close()
+    assert got == dict(frames)
+    assert s.counters["foreign_frames"] == 2

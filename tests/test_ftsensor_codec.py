@@ -153,3 +153,37 @@ def test_sequence_tracker_drops_late_and_repeated_records():
     t = SequenceTracker()
     assert [t.accept(s) for s in (1, 2, 4, 3, 4, 5, 2)] == [1, 1, 1, 0, 0, 1, 0]
     assert (t.lost, t.out_of_order, t.duplicates) == (0, 1, 2)
+
+
+def test_sequence_tracker_faults_implausible_numbers_without_moving():
+    t = SequenceTracker(history=100, max_jump=50, period_ns=2e6)
+    ms = 1_000_000
+    assert t.accept(10, 0)
+    assert not t.accept(10 + 1000, 2 * ms)  # 1000 ahead 2 ms later: no loss burst does that
+    assert t.fault["diff"] == 1000 and "ahead" in t.fault["why"] and not t.fault["resync"]
+    assert not t.accept(10 - 500, 4 * ms)  # 500 behind, past the 100 of history
+    assert "behind" in t.fault["why"]
+    assert [t.accept(s, (6 + k) * ms) for k, s in enumerate((11, 12, 14))] == [1, 1, 1]
+    assert (t.faults, t.lost, t.duplicates, t.last) == (2, 1, 0, 14)  # the real stream went on
+
+
+def test_sequence_tracker_takes_a_jump_the_elapsed_time_explains_as_loss():
+    t = SequenceTracker(max_jump=50, period_ns=2e6)
+    assert t.accept(1, 0)
+    assert t.accept(1 + 5000, 10_000_000_000)  # 10 s of silence (a stall): 4999 really lost
+    assert (t.faults, t.lost) == (0, 4999)
+
+
+def test_sequence_tracker_follows_a_consistent_new_numbering_after_resync_after_records():
+    t = SequenceTracker(max_jump=50, period_ns=2e6, resync_after=4)
+    ms = 1_000_000
+    assert t.accept(100, 0)
+    got = [t.accept(10**6 + k, (k + 1) * 2 * ms) for k in range(6)]
+    assert got == [0, 0, 0, 1, 1, 1] and (t.faults, t.resyncs, t.last) == (3, 1, 10**6 + 5)
+    # interleaved with the real stream, a consistent bogus numbering never takes over
+    t = SequenceTracker(max_jump=50, period_ns=2e6, resync_after=4)
+    assert t.accept(100, 0)
+    for k in range(10):
+        assert not t.accept(10**6 + k, (2 * k + 1) * ms)
+        assert t.accept(101 + k, (2 * k + 2) * ms)
+    assert (t.faults, t.resyncs, t.last) == (10, 0, 110)

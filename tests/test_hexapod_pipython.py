@@ -30,7 +30,7 @@ def dev(request, mock):
     with GCSDevice(gateway=gateway) as device:
         yield device
     # GCSDevice.__del__ closes again and PISocket.close() then raises EBADF from the garbage
-    # collector (gcs-hexapod.md §2.5); make the second close a no-op
+    # collector (a PIPython quirk: its __del__ closes again); make the second close a no-op
     gateway.close = lambda: None
 
 

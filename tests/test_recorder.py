@@ -1,9 +1,12 @@
-"""The recorder: schema 1 exactly, labels, SWMR reading, crash safety, draining, input checks."""
+"""The recorder: schema 1 exactly, labels, SWMR reading, crash safety, draining, input checks,
+a full disk (a real small file system), and `rig recover` on what kill -9 leaves."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,12 +16,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from _recorder_helpers import SHAPE, make_writer, vol, wr
+from _recorder_helpers import SHAPE, make_writer, record, small_filesystem, vol, wr
 
-from recorder import open_experiment
+from recorder import h5file, open_experiment
 from recorder.recorder import Recorder
 from recorder.sync import Labeler, label_volumes
-from recorder.writer import WriterError
+from recorder.writer import STREAMS, WriterError, reserve_path, sidecar_path
+from rig.cli import main as rig
+
+ROOT = Path(__file__).resolve().parent.parent
 
 MS = 1_000_000
 P = 2 * MS  # wrench period, 500 Hz
@@ -354,3 +360,203 @@ def test_sigkill_leaves_a_readable_file_with_everything_up_to_one_second_before(
         assert np.allclose(e.volume(len(frames) - 1), len(frames) - 1)
         assert e["label/valid"][: len(due)].all()
         json.dumps(e.counters)
+
+
+def _rig(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """The CLI in a child process, as an operator runs it."""
+    return subprocess.run([sys.executable, "-m", "rig.cli", *argv], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)  # fmt: skip
+
+
+def test_kill_9_leaves_a_file_plain_h5py_refuses_until_rig_recover_clears_it(path, writer_process):
+    puts = _read_puts(writer_process, 120)
+    os.kill(writer_process.pid, signal.SIGKILL)
+    t_kill = time.monotonic_ns()
+    writer_process.wait(10)
+    with pytest.raises(OSError, match="already open for write"):  # the issue: README said it reads
+        h5py.File(path, "r")
+    with open_experiment(path) as e:  # our reader reads it as it stands, and says how it was left
+        assert (e.mode, e.status) == ("writer gone", "recording")
+        n, nw, frames = e.n_volumes, e.n_wrench, e["oct/frame_index"].tolist()
+        t_last = (int(e["oct/t_ns"][-1]) - int(e["oct/t_ns"][0])) / 1e9
+    shown = _rig("inspect", str(path))
+    assert shown.returncode == 0 and "status: recording" in shown.stdout
+    assert "left open for writing by a writer that is gone" in shown.stdout
+    assert f"rig recover {path}" in shown.stdout
+
+    done = _rig("recover", str(path))
+    status = f"interrupted: last intact volume {n - 1} at t={t_last:.3f} s"
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(
+        f"{path}: recovered: open-for-write flag cleared, status {status!r}"
+    )
+    with h5py.File(path, "r") as f:  # plain h5py, as HDFView or MATLAB
+        assert f.attrs["status"] == status
+        assert {f[c].shape[0] for c in STREAMS["volume"]} == {n}  # whole samples only
+        assert {f[c].shape[0] for c in STREAMS["wrench"]} == {nw}
+        assert f["oct/frame_index"][()].tolist() == frames == list(range(n))
+        for i in range(n):
+            assert np.all(f["oct/volume"][i] == i), i
+        record_ = json.loads(f.attrs["recovered"])
+        assert record_["previous_status"] == "recording" and record_["flag_was_set"] is True
+    due = [i for i, t in puts if t <= t_kill - 1_000_000_000]
+    assert len(due) >= 60 and set(due) <= set(frames)  # nothing flushed before the kill was lost
+    assert not reserve_path(path).exists()
+    with open_experiment(path) as e:
+        assert (e.mode, e.status, e.n_volumes) == ("closed", status, n)
+    again = _rig("recover", str(path))
+    assert (
+        again.returncode == 0
+        and f"nothing to recover: closed with status {status!r}" in again.stdout
+    )
+
+
+def test_recover_refuses_a_file_a_live_process_is_writing(path, writer_process):
+    _read_puts(writer_process, 30)
+    done = _rig("recover", str(path))
+    assert done.returncode == 3
+    assert done.stderr.startswith(
+        f"rig recover: {path}: still being written by process {writer_process.pid} ("
+    )
+    assert writer_process.poll() is None
+    assert h5file.read_superblock(path).open_for_write  # untouched: still its writer's
+    shown = _rig("inspect", str(path))
+    assert f"being written now (process {writer_process.pid})" in shown.stdout
+
+
+def _left_open_foreign(path: Path) -> Path:
+    f = h5py.File(path.with_suffix(".tmp"), "w", libver="latest")
+    f["images"] = np.zeros((4, 4))
+    f.swmr_mode = True
+    f.flush()
+    path.write_bytes(path.with_suffix(".tmp").read_bytes())  # as a killed writer leaves it
+    f.close()
+    return path
+
+
+@pytest.mark.parametrize(
+    "kind, problem",
+    [
+        ("text", "not an HDF5 file (no HDF5 signature"),
+        ("foreign", "not an experiment file: HDF5, but without the root attribute 'schema'"),
+        ("truncated", "truncated at byte"),
+        ("missing", "no such file"),
+    ],
+)
+def test_recover_refuses_what_is_not_a_killed_experiment_file_and_changes_nothing(
+    tmp_path, capsys, kind, problem
+):
+    p = tmp_path / "exp-000.h5"
+    if kind == "text":
+        p.write_text("not hdf5\n")
+    elif kind == "foreign":
+        _left_open_foreign(p)
+    elif kind == "truncated":
+        record(p, 40)
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    before = hashlib.sha256(p.read_bytes()).hexdigest() if p.exists() else None
+    code = rig(["recover", str(p)])
+    out, err = capsys.readouterr()
+    assert code == 3 and out == ""
+    assert err.count("\n") == 1 and err.startswith(f"rig recover: {p}: {problem}"), err
+    assert (hashlib.sha256(p.read_bytes()).hexdigest() if p.exists() else None) == before
+
+
+FULL_DISK_SCRIPT = """
+import sys, time, resource
+sys.path.insert(0, {tests!r})
+import recorder.writer
+{setup}
+from _recorder_helpers import make_writer, vol, wr
+from recorder.recorder import Recorder
+shape = (32, 32, 430)
+errors = []
+rec = Recorder(make_writer({path!r}, volume_shape=shape, flush_interval_s=0.05),
+               on_error=errors.append).start()
+t0, i = 10**12, 0
+while not errors and i < 3000:
+    rec.put_volume(vol(i, t0 + i * 16_666_667, shape))
+    for k in range(8 * i, 8 * i + 8):
+        rec.put_wrench(wr(k, t0 + k * 2_000_000), tip=(0.0, 0.0, 0.0))
+    time.sleep(0.004)
+    i += 1
+print("errors", len(errors), errors[0] if errors else "")
+counters = rec.close("complete")
+print("status", rec.writer.status)
+print("written", counters["volume"]["written"], "lost", counters["volume"].get("lost"))
+print("outcome", rec.writer.outcome)
+"""
+
+
+def _fill_until_full(disk: Path, path: Path, mounted: bool, setup: str = ""):
+    """Record into a 20 MB file system until it is full; the recording process must end by
+    itself (the issue: it segfaulted, rc -11). Without a mount, RLIMIT_FSIZE (EFBIG) instead."""
+    if not mounted:
+        setup += "\nresource.setrlimit(resource.RLIMIT_FSIZE, (20 << 20, resource.RLIM_INFINITY))"
+    code = FULL_DISK_SCRIPT.format(tests=str(ROOT / "tests"), path=str(path), setup=setup)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180,
+                       cwd=ROOT)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r, "No space left on device" if mounted else "File too large"
+
+
+def test_a_full_disk_ends_the_recording_with_its_status_keeping_every_row_written(tmp_path):
+    disk = tmp_path / "disk"
+    with small_filesystem(disk, 20) as mounted:
+        path = disk / "exp-000.h5"
+        r, reason = _fill_until_full(disk, path, mounted)
+        assert f"errors 1 {path}: write error while " in r.stdout and reason in r.stdout
+        status = f"aborted: write error: {reason}"
+        assert f"status {status}\n" in r.stdout
+        written = int(re.search(r"written (\d+) lost (\d+)", r.stdout).group(1))
+        with open_experiment(path) as e:
+            assert e.status == status
+            if mounted:  # the reserve made room: the file itself took its status, and closed
+                assert e.mode == "closed"
+                assert (
+                    f"outcome file closed with status {status!r}, keeping {written} volumes"
+                    in r.stdout
+                )
+            n = e.n_volumes
+            assert n == written > 5
+            assert e["oct/frame_index"].tolist() == list(range(n))
+            for i in range(n):  # every row it holds was written; none is made up of zeros
+                assert np.all(e.volume(i) == i), i
+            assert e.events[-1][1] == "error" and reason in e.events[-1][2]
+        if mounted:
+            with h5py.File(path, "r") as f:
+                assert f.attrs["status"] == status
+                assert {f[c].shape[0] for c in STREAMS["volume"]} == {n}
+        assert not reserve_path(path).exists()
+
+
+def test_a_file_that_cannot_take_its_status_gets_a_sidecar_that_recover_applies(tmp_path):
+    disk = tmp_path / "disk"
+    with small_filesystem(disk, 20) as mounted:
+        path = disk / "exp-000.h5"
+        # the bounded child that finishes the file runs out of time: the sidecar is the fallback
+        r, reason = _fill_until_full(
+            disk, path, mounted, "recorder.writer.FINALIZE_TIMEOUT_S = 0.01"
+        )
+        status = f"aborted: write error: {reason}"
+        assert "outcome the file could not take its final status" in r.stdout
+        assert f"status {status!r} and the rows kept" in r.stdout
+        side = json.loads(sidecar_path(path).read_text())
+        assert side["status"] == status
+        with pytest.raises(OSError, match="already open for write|truncated file"):
+            h5py.File(path, "r")  # (EFBIG: its writer had allocated space it could not write)
+        with open_experiment(path) as e:
+            assert (e.mode, e.status) == ("writer gone", status)
+            n = e.n_volumes
+            assert n == side["rows"]["oct/volume"] > 5
+            assert e.events[-1][1] == "error" and reason in e.events[-1][2]
+        shown = _rig("inspect", str(path))
+        assert "its writer hit a write error" in shown.stdout and status in shown.stdout
+        done = _rig("recover", str(path))
+        assert done.returncode == 0, done.stderr
+        with h5py.File(path, "r") as f:
+            assert f.attrs["status"] == status
+            assert {f[c].shape[0] for c in STREAMS["volume"]} == {n}
+            for i in range(n):
+                assert np.all(f["oct/volume"][i] == i), i
+        assert not sidecar_path(path).exists()

@@ -143,6 +143,40 @@ def test_force_monitor_uses_the_tip_transform_magnitude():
     assert latch.is_set()
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # inf * 0
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_force_monitor_trips_on_a_non_finite_force(bad):
+    """NaN compares false with everything: `f > limit` alone would pass it for ever."""
+    latch = StopLatch(lambda: None)
+    mon = ForceLimitMonitor(latch, 1.0, _chain())
+    mon(_sample(1, 0.2))
+    assert not latch.is_set()
+    mon(_sample(2, bad))
+    assert latch.cause == safety.FORCE_LIMIT
+    assert "non-finite" in latch.tripped.detail and "ft_sequence 1002" in latch.tripped.detail
+    assert mon.non_finite == 1 and mon.over_limit == 1
+
+
+def test_force_monitor_trips_when_a_record_cannot_be_checked():
+    latch = StopLatch(lambda: None)
+    mon = ForceLimitMonitor(latch, 1.0, _chain())
+    s = _sample(1, 0.0)
+    s.wrench = (0.0, 0.0)  # not six values: the chain raises, the force is unknown
+    mon(s)
+    assert latch.cause == safety.FORCE_LIMIT and "force check failed" in latch.tripped.detail
+    assert mon.errors == 1 and mon.processed == 1
+
+
+def test_a_stream_fault_stop_from_the_sensor_trips_the_latch():
+    latch = StopLatch(lambda: None)
+    mon = ForceLimitMonitor(latch, 1.0, _chain())
+    mon.on_stream_fault({"kind": "sequence", "stop": False, "detail": "one bogus record"})
+    assert not latch.is_set() and mon.stream_faults == 1
+    mon.on_stream_fault({"kind": "sequence", "stop": True, "detail": "3 faults", "t_ns": 7})
+    assert latch.tripped == safety.Trip(7, safety.WRENCH_FAULT, "3 faults")
+    assert latch.status == "stopped: wrench stream fault"
+
+
 def test_force_monitor_refuses_a_non_positive_limit():
     with pytest.raises(ValueError, match="force limit = 0"):
         ForceLimitMonitor(StopLatch(lambda: None), 0, _chain())
@@ -164,6 +198,22 @@ def test_watchdog_trips_when_an_armed_stream_goes_quiet():
     assert not latch.is_set()
     dog.check(t0 + 51_000_000)
     assert latch.cause == safety.STALE_WRENCH and "no wrench for 51.0 ms" in latch.tripped.detail
+
+
+def test_watchdog_judges_a_stream_seen_before_arm_from_the_arm_time():
+    """A stream that streamed before arm() and goes quiet right then still trips: the session
+    arms after the first records, and nothing accepted afterwards must mean a stop."""
+    latch = StopLatch(lambda: None)
+    dog = Watchdog(latch)
+    feed = dog.watch("wrench", safety.STALE_WRENCH, period_s=0.002, periods=25)  # 50 ms
+    feed(time.monotonic_ns() - 5_000_000)
+    dog.arm()  # and never fed again
+    t = time.monotonic_ns()
+    for k in range(1, 10):
+        dog.check(t + k * 5_000_000)  # up to 45 ms after arm
+    assert not latch.is_set()
+    dog.check(t + 55_000_000)
+    assert latch.cause == safety.STALE_WRENCH and "no wrench for" in latch.tripped.detail
 
 
 def test_watchdog_thread_trips_a_real_stall_and_stops_cleanly():
@@ -315,3 +365,20 @@ def test_a_stop_event_on_the_bus_is_an_operator_stop(mock_rig, tmp_path):
     assert r.status == "stopped: operator" and "panel button" in r.trip.detail
     with open_experiment(r.path) as e:
         assert any(k == "stop" and "operator" in d for _, k, d in e.events)
+
+
+def test_watchdog_trips_a_quiet_stream_even_when_every_tick_comes_late():
+    latch = StopLatch(lambda: None)
+    dog = Watchdog(latch, tick_s=0.005)  # a tick later than 20 ms counts as our own stall
+    feed = dog.watch("wrench", safety.STALE_WRENCH, period_s=0.002, periods=25)  # 50 ms
+    dog.arm()
+    t0 = 10**9
+    feed(t0)
+    dog.check(t0)
+    now = t0
+    while not latch.is_set() and now < t0 + 10**9:  # every tick 25 ms late, for up to 1 s
+        now += 25_000_000
+        dog.check(now)
+    assert latch.cause == safety.STALE_WRENCH
+    assert dog.own_stalls >= 2
+    assert now - t0 <= 2 * 100_000_000 + 50_000_000  # grace once per 2x timeout, then the limit

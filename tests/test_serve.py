@@ -236,5 +236,51 @@ def test_rig_serve_refuses_a_missing_checkpoint_naming_it(tmp_path, capsys):
     from rig.cli import main
 
     missing = tmp_path / "nope.pt"
-    assert main(["serve", "--checkpoint", str(missing)]) == 2
-    assert str(missing) in capsys.readouterr().err
+    assert main(["serve", "--checkpoint", str(missing)]) == 3  # rig.cli: bad file or path
+    err = capsys.readouterr().err
+    assert str(missing) in err and "no such file" in err and err.count("\n") == 1
+
+
+class PickyTestEstimator(WindowMeanTestEstimator):
+    """Raises in push on a volume whose first voxel is 1000, returns NaN for 2000 (input that
+    passes the bus but not the model); reset() forgets the window, as the real one does."""
+
+    resets = 0
+
+    def push(self, data, frame_index, t_ns):
+        if data.flat[0] == 1000:
+            raise RuntimeError("cannot preprocess this volume")
+        super().push(data, frame_index, t_ns)
+
+    def estimate(self):
+        return float("nan") if self.window[-1][1] == 2000 else super().estimate()
+
+    def reset(self):
+        self.resets += 1
+        self.window.clear()
+
+
+def test_volumes_the_estimator_refuses_are_counted_and_the_service_goes_on(rig_bus):
+    vol_pub, closers = rig_bus
+    est = PickyTestEstimator(history=1)
+    lines: list[str] = []
+    svc = EstimateService(est, vol_pub.endpoint, "tcp://127.0.0.1:0", status_interval_s=0,
+                          log=lines.append)  # fmt: skip
+    closers.append(svc.close)
+    est_sub = Subscriber(svc.pub.endpoint, ["estimate"])
+    closers.append(est_sub.close)
+    bus.connect(vol_pub, svc.sub)
+    bus.connect(svc.pub, est_sub)
+    svc.start()
+    values = [1, 1000, 2, 2000, 3]
+    for i, v in enumerate(values):
+        vol_pub.publish("volume", bus.volume_header(i, time.monotonic_ns()), volume(v, (4, 4, 4)))
+        time.sleep(0.05)
+    deadline = time.monotonic() + 10
+    got = collect(est_sub, lambda: svc.volumes >= len(values) or time.monotonic() > deadline)
+    assert [e["force"] for e in got] == [1.0, 2.0, 3.0]  # no NaN was ever published
+    assert svc.error is None and svc._thread.is_alive()
+    assert svc.rejects == {"estimator": 2} and est.resets == 2
+    assert svc.stats()["rejected"] == {"estimator": 2}
+    assert any("estimator refused it (RuntimeError: cannot preprocess" in ln for ln in lines)
+    assert svc.seq + svc.skipped + svc.warmup + svc.refused == len(values)

@@ -1,21 +1,27 @@
-"""Session faults on the mock rig: a lost hexapod or OCT, kill -9, Ctrl-C, a refused config."""
+"""Session faults on the mock rig: a lost hexapod or OCT, kill -9, Ctrl-C, a refused config,
+a disk that fills up mid-experiment (a real small file system), a session id that is a path."""
 
 from __future__ import annotations
 
 import os
+import re
+import resource
 import signal
 import subprocess
 import sys
 import threading
 import time
 
+import h5py
 import numpy as np
 import pytest
 
 from mocks.truth import open_truth
 from recorder import open_experiment
+from rig.cli import main as rig
 from rig.session import SessionOptions
 from rig.session import run_session as run_session_cli
+from tests._recorder_helpers import small_filesystem
 from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, write_config
 
 
@@ -136,3 +142,126 @@ def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(mock_rig, t
     cmds, t = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
     assert np.any((cmds == "#24") & (t > t_int))
     assert not (out / "c" / "exp-001.h5").exists()
+
+
+SMALL_OCT = {"oct": {"shape": [16, 16, 64]}}  # 32 kB volumes: 2 MB/s, a 6 s experiment fits 32 MB
+
+
+def _session_cmd(cfg, out, sid: str, duration: str) -> list[str]:
+    return [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration",
+            duration, "--out", str(out), "--session-id", sid, "--quiet", "--seed", "3"]  # fmt: skip
+
+
+@pytest.mark.mock_rig(overrides=SMALL_OCT)
+def test_a_disk_filling_up_mid_experiment_stops_motion_and_closes_the_file_saying_so(
+    mock_rig, tmp_path
+):
+    """The issue: on a 60 MB disk #24 was sent, then the session segfaulted (rc -11), leaving
+    the file at `recording`. Here another writer fills a 32 MB tmpfs while the session records
+    (without a mount: RLIMIT_FSIZE makes the session's own writes fail, EFBIG)."""
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, SMALL_OCT)
+    disk = tmp_path / "disk"
+    log = tmp_path / "session.log"
+    with small_filesystem(disk, 32) as mounted:
+        limit = None if mounted else (lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (4 << 20, resource.RLIM_INFINITY)))  # fmt: skip
+        with open(log, "w") as f:
+            proc = subprocess.Popen(_session_cmd(cfg, disk, "f", "6"), stdout=f,
+                                    stderr=subprocess.STDOUT, preexec_fn=limit)  # fmt: skip
+        path = disk / "f" / "exp-000.h5"
+        try:
+            deadline = time.monotonic() + 40
+            while True:  # until about half a second of volumes is on disk
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+                if path.exists():
+                    try:
+                        with open_experiment(path) as e:
+                            if e.n_volumes > 30:
+                                seen = e["oct/frame_index"].tolist()
+                                last_seen = e.volume(len(seen) - 1)
+                                break
+                    except (OSError, ValueError):
+                        pass
+                time.sleep(0.05)
+            if mounted:  # another writer takes the rest of the disk
+                with open(disk / "filler", "wb") as filler:
+                    with pytest.raises(OSError):
+                        while True:
+                            filler.write(b"\0" * (1 << 20))
+                            filler.flush()
+            code = proc.wait(60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        text = log.read_text()
+        reason = "No space left on device" if mounted else "File too large"
+        status = f"aborted: write error: {reason}"
+        assert code == 1, text  # non-zero, and no signal (the issue: -11)
+        assert f"session aborted: write error on {path}: motion stopped; " in text
+        if mounted:
+            assert f"file closed with status {status!r}, keeping " in text
+            with h5py.File(path, "r") as f:  # closed: plain h5py opens it
+                assert f.attrs["status"] == status
+        with open_experiment(path) as e:
+            assert e.status == status
+            fi = e["oct/frame_index"]
+            assert np.all(np.diff(fi) == 1) and fi[: len(seen)].tolist() == seen
+            assert np.array_equal(e.volume(len(seen) - 1), last_seen)
+            t_err, kind, detail = e.events[-1]
+            assert kind == "error" and reason in detail
+            assert e.n_wrench > 5 * len(seen) and e.n_labels >= e.n_volumes - 1  # may trail one
+        mock_rig.truth.flush()
+        truth = open_truth(mock_rig.truth_path)
+        cmds, t = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
+        stops = t[cmds == "#24"]
+        assert np.any((stops >= t_err) & (stops < t_err + 1_000_000_000)), "no #24 after the error"
+        # every volume the OCT sent more than a flush (0.5 s, + transport) before the error is kept
+        sent = truth["oct/frame_index"][
+            (truth["oct/t_send_ns"] <= t_err - 1_000_000_000) & (truth["oct/frame_index"] >= fi[0])
+        ]
+        assert np.setdiff1d(sent, fi).size == 0
+
+
+def test_an_experiment_that_cannot_fit_is_refused_naming_folder_free_and_needed_bytes(
+    mock_rig, tmp_path
+):
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    disk = tmp_path / "disk"
+    with small_filesystem(disk, 60) as mounted:
+        # the issue's 60 MB disk and a 10 s experiment (about 0.6 GB); without a mount, an
+        # experiment longer than any disk here holds
+        duration = "10" if mounted else "10000000"
+        r = subprocess.run(_session_cmd(cfg, disk, "s", duration), capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+        folder = disk / "s"
+        m = re.search(
+            rf"not enough free space in {re.escape(str(folder))}: (\d+) bytes free \(\S+ MB\), "
+            r"experiment 0 \(\S+ s\) needs about (\d+) bytes",
+            r.stdout,
+        )
+        assert r.returncode == 1 and m, r.stdout + r.stderr
+        free, need = map(int, m.groups())
+        assert free < need and (not mounted or free <= 60 << 20)
+        assert not list(folder.glob("*.h5"))
+    time.sleep(0.2)
+    assert mock_rig.hexapod.command_log == []  # refused before anything connected
+
+
+@pytest.mark.parametrize("sid", ["../../x", "ABSOLUTE", "..", ".", "a/b", "x" * 65, "", "a b"])
+def test_a_session_id_that_is_not_a_plain_name_is_refused_before_anything_connects(
+    mock_rig, tmp_path, capsys, sid
+):
+    if sid == "ABSOLUTE":
+        sid = str(tmp_path / "elsewhere")
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    out = tmp_path / "a" / "b" / "runs"
+    code = run_session_cli(SessionOptions(config_path=cfg, out=out, session_id=sid, quiet=True))
+    assert code == 2
+    assert f"refused before any motion: --session-id {sid!r}: must be a plain folder name" in (
+        capsys.readouterr().out
+    )
+    code = rig(["session", "--config", str(cfg), "--out", str(out), "--session-id", sid])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith(f"rig session: --session-id {sid!r}: must be"), err
+    time.sleep(0.2)
+    assert mock_rig.hexapod.command_log == []
+    assert not (tmp_path / "a").exists() and not (tmp_path / "elsewhere").exists()  # no folder

@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from inference.checkpoint import load_checkpoint, load_state
 from inference.data import ForceDataset, Preprocessing, cache_path, kfold, load_experiment
 from inference.train import EMA, TrainConfig, load_model, predict, state_path, train
 from tests._model_data import write_experiment, write_experiments
@@ -66,7 +67,7 @@ def test_checkpoint_round_trip_rebuilds_the_estimator(data_dir, tmp_path):
     assert float(np.mean(np.abs(yhat - y))) == pytest.approx(ckpt["metrics"]["val_mae"], rel=1e-5)
     for k, v in ckpt["state_dict"].items():  # the saved weights are the EMA, not the raw ones
         torch.testing.assert_close(model.state_dict()[k], v)
-    raw = torch.load(state_path(out), weights_only=False)["model"]
+    raw = load_state(state_path(out), model_name=MODEL)["model"]
     assert not torch.equal(raw["fc.weight"], ckpt["state_dict"]["fc.weight"])
 
 
@@ -78,11 +79,11 @@ def test_same_seed_gives_same_weights_and_resume_continues_exactly(data_dir, tmp
     c = tmp_path / "c.pt"
     train(config(data_dir, c, max_steps=4, epochs=3))  # stops mid-epoch 1 (3 steps per epoch)
     train(config(data_dir, c, max_steps=6, epochs=3, resume=True))
-    sa, sb, sc = (torch.load(p, weights_only=False)["state_dict"] for p in (a, b, c))
+    sa, sb, sc = (load_checkpoint(p)["state_dict"] for p in (a, b, c))
     for k in sa:
         torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=0)
         torch.testing.assert_close(sa[k], sc[k], rtol=1e-6, atol=1e-8)
-    assert torch.load(state_path(c), weights_only=False)["step"] == 6
+    assert load_state(state_path(c))["step"] == 6
 
 
 def test_short_training_on_a_recorded_mock_session_learns_and_beats_constant_on_held_out(

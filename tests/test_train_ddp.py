@@ -8,8 +8,7 @@ import socket
 import subprocess
 import sys
 
-import torch
-
+from inference.checkpoint import load_checkpoint
 from tests._model_data import write_experiments
 
 
@@ -34,7 +33,7 @@ def test_torchrun_two_gloo_processes_train_and_rank0_writes_checkpoint(tmp_path)
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert proc.stdout.count("trained resnet2d-s") == 1  # only rank 0 reports
-    ckpt = torch.load(out, weights_only=False)
+    ckpt = load_checkpoint(out)
     assert ckpt["world_size"] == 2
     # 60 training windows, 30 per rank, 4 per step: 7 steps per epoch, 2 epochs
     assert ckpt["metrics"]["step"] == 14

@@ -1,4 +1,4 @@
-"""The truth file: DESIGN.md's layout exactly, thread-safe appends, readable while written."""
+"""The truth file: the layout of docs/design.md exactly, thread-safe appends, readable while written."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ EXPECTED = {
     "hexapod/t_recv_ns": ("int64", (0,)),
     "hexapod/command": ("|S256", (0,)),
 }
-# Beyond DESIGN.md's layout (documented in mocks/truth.py): when the mock really emitted a record.
+# Beyond the base layout (documented in mocks/truth.py): when the mock really emitted a record.
 EXTENSIONS = {"netft/t_emit_ns": ("int64", (0,))}
 
 

@@ -2,10 +2,23 @@
 
 Sources: HTTP `GET /netftapi2.xml` (cfgcpf, cfgcpt, cfgfu/cfgtu codes or scfgfu/scfgtu strings)
 or TCP 49151 READCALINFO. `to_si` turns counts into N and N·m whatever units the box uses.
+
+Every calibration is checked before it is used (`Calibration.check`, run by each loader and by
+both transports): a NaN, infinite, zero or negative count rate would make every force NaN, 0 or
+inf, and `f > limit` is never true for NaN. The counts per unit must also fit the sensor: the
+full scale of the Nano43 SI-36-0.5 (36 N, 0.5 N·m, `SENSOR_RANGE`) must span at least 2^15
+counts (the 16-bit resolution of the box's own data path; fewer would quantise forces coarser
+than range/32768, e.g. 1 count per N could never show a 1.5 N limit being crossed finely) and at
+most 2^31 - 1 (the int32 count of RDT and CAN long data: more would wrap before the sensor
+saturates). For forces that is 910 to 5.97e7 counts per N, for torques 65536 to 4.29e9 counts per
+N·m (in the box's units: times the unit's size in SI). So a count at the int32 rail is always at
+least the full scale, finite and over any limit the config allows (36 N at most). The 16-bit
+scale factors must be integers 1..65535 (uint16 in READCALINFO).
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import urllib.error
 import urllib.request
@@ -38,6 +51,11 @@ _UNIT_ALIASES = {
 }
 
 
+SENSOR_RANGE = (36.0, 0.5)  # Nano43 SI-36-0.5 full scale: N, N·m
+FULL_SCALE_MIN_COUNTS = 1 << 15  # the 16-bit resolution of the box's own data path
+FULL_SCALE_MAX_COUNTS = (1 << 31) - 1  # the int32 count of RDT records and CAN long data
+
+
 def _unit(text: str, table: dict[str, float], field: str) -> str:
     key = text.strip().replace("·", "-").replace(" ", "").lower()
     name = _UNIT_ALIASES.get(key, key)
@@ -61,8 +79,58 @@ class Calibration(NamedTuple):
         t = codec.TORQUE_TO_SI[self.torque_unit] / self.counts_per_torque
         return (f, f, f, t, t, t)
 
+    def check(self, where: str, names: dict[str, str] | None = None) -> Calibration:
+        """Self when every value is usable (see the module's text), else FTSensorError naming
+        `where` (the URL, the box or the config), the field (as `names` calls it), the value
+        and the rule."""
+        names = names or {}
+
+        def bad(field: str, value, rule: str) -> FTSensorError:
+            return FTSensorError(f"{where}: {names.get(field, field)} = {value!r}: must {rule}")
+
+        for field, table in (
+            ("force_unit", codec.FORCE_TO_SI),
+            ("torque_unit", codec.TORQUE_TO_SI),
+        ):
+            if getattr(self, field) not in table:
+                raise bad(field, getattr(self, field), f"be one of {sorted(table)}")
+        for field, unit, table, span, si in (
+            ("counts_per_force", self.force_unit, codec.FORCE_TO_SI, SENSOR_RANGE[0], "N"),
+            ("counts_per_torque", self.torque_unit, codec.TORQUE_TO_SI, SENSOR_RANGE[1], "N-m"),
+        ):
+            v = getattr(self, field)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise bad(field, v, "be a number")
+            if not math.isfinite(v) or v <= 0:
+                raise bad(field, v, "be a finite number > 0")
+            per_si = v / table[unit]  # counts per N (N-m)
+            lo = FULL_SCALE_MIN_COUNTS / span * table[unit]
+            hi = FULL_SCALE_MAX_COUNTS / span * table[unit]
+            if not lo <= v <= hi:
+                raise bad(
+                    field,
+                    v,
+                    f"satisfy {lo:.6g} <= value <= {hi:.6g} counts per {unit}: the full scale "
+                    f"{span:g} {si} would be {span * per_si:.6g} counts, outside "
+                    f"{FULL_SCALE_MIN_COUNTS}..{FULL_SCALE_MAX_COUNTS}",
+                )
+        sf = self.scale_factors
+        ok_len = isinstance(sf, tuple | list) and len(sf) == 6
+        if not ok_len or not all(
+            not isinstance(x, bool)
+            and isinstance(x, int | float)
+            and math.isfinite(x)
+            and x == int(x)
+            and 1 <= x <= 0xFFFF
+            for x in sf
+        ):
+            raise bad("scale_factors", tuple(sf) if ok_len else sf, "be 6 integers 1..65535")
+        return self
+
     @classmethod
-    def from_calinfo(cls, info: codec.CalInfo, source: str = "tcp") -> Calibration:
+    def from_calinfo(
+        cls, info: codec.CalInfo, source: str = "tcp", where: str = "READCALINFO"
+    ) -> Calibration:
         return cls(
             float(info.counts_per_force),
             float(info.counts_per_torque),
@@ -70,66 +138,85 @@ class Calibration(NamedTuple):
             codec.TORQUE_UNITS[info.torque_units],
             tuple(int(s) for s in info.scale_factors),
             source,
-        )
+        ).check(where)
 
     @classmethod
     def from_config(cls, section: dict) -> Calibration:
+        try:
+            cpf = float(section["counts_per_force"])
+            cpt = float(section["counts_per_torque"])
+        except (TypeError, ValueError) as e:
+            raise FTSensorError(f"ftsensor calibration from the config: {e}") from None
         return cls(
-            float(section["counts_per_force"]),
-            float(section["counts_per_torque"]),
+            cpf,
+            cpt,
             section.get("force_unit", "N"),
             section.get("torque_unit", "N-m"),
             tuple(section.get("scale_factors", (1,) * 6)),
             "config",
+        ).check(
+            "calibration from the config ([ftsensor])",
+            {
+                k: f"ftsensor.{k}"
+                for k in ("counts_per_force", "counts_per_torque", "scale_factors")
+            },
         )
 
 
-def parse_netftapi2(text: str | bytes) -> Calibration:
-    """Calibration from the text of /netftapi2.xml."""
+def parse_netftapi2(text: str | bytes, source: str = "netftapi2.xml") -> Calibration:
+    """Calibration from the text of /netftapi2.xml (source: its URL, named in every error)."""
     try:
         root = ET.fromstring(text)
     except ET.ParseError as e:
-        raise FTSensorError(f"netftapi2.xml: not XML ({e})") from None
+        raise FTSensorError(f"{source}: not XML ({e})") from None
 
     def field(name: str, required: bool = True) -> str | None:
         el = root.find(name)
         if el is None or el.text is None:
             if required:
-                raise FTSensorError(f"netftapi2.xml: field <{name}> missing")
+                raise FTSensorError(f"{source}: field <{name}> missing")
             return None
         return el.text.strip()
 
-    try:
-        cpf = float(field("cfgcpf"))
-        cpt = float(field("cfgcpt"))
-    except ValueError as e:
-        raise FTSensorError(f"netftapi2.xml: cfgcpf/cfgcpt not numbers ({e})") from None
-    for name, v in (("cfgcpf", cpf), ("cfgcpt", cpt)):
-        if v <= 0:
-            raise FTSensorError(f"netftapi2.xml: {name} = {v}: must be > 0")
+    values = {}
+    for name in ("cfgcpf", "cfgcpt"):
+        text_v = field(name)
+        try:
+            values[name] = float(text_v)
+        except ValueError:
+            raise FTSensorError(f"{source}: {name} = {text_v!r}: must be a number") from None
+
+    def code_of(name: str, table: dict) -> str:
+        text_v = field(name)
+        try:
+            code = int(text_v)
+        except ValueError:
+            code = None
+        if code not in table:
+            raise FTSensorError(
+                f"{source}: {name} = {text_v!r}: must be a unit code {sorted(table)}"
+            )
+        return table[code]
+
     fu, tu = field("scfgfu", False), field("scfgtu", False)
     if fu is None:
-        code = int(field("cfgfu"))
-        if code not in codec.FORCE_UNITS:
-            raise FTSensorError(f"netftapi2.xml: cfgfu = {code}: unknown unit code")
-        fu = codec.FORCE_UNITS[code]
+        fu = code_of("cfgfu", codec.FORCE_UNITS)
     if tu is None:
-        code = int(field("cfgtu"))
-        if code not in codec.TORQUE_UNITS:
-            raise FTSensorError(f"netftapi2.xml: cfgtu = {code}: unknown unit code")
-        tu = codec.TORQUE_UNITS[code]
-    fu = _unit(fu, codec.FORCE_TO_SI, "force unit")
-    tu = _unit(tu, codec.TORQUE_TO_SI, "torque unit")
-    return Calibration(cpf, cpt, fu, tu, (1,) * 6, "http")
+        tu = code_of("cfgtu", codec.TORQUE_UNITS)
+    fu = _unit(fu, codec.FORCE_TO_SI, f"{source}: force unit")
+    tu = _unit(tu, codec.TORQUE_TO_SI, f"{source}: torque unit")
+    cal = Calibration(values["cfgcpf"], values["cfgcpt"], fu, tu, (1,) * 6, "http")
+    return cal.check(source, {"counts_per_force": "cfgcpf", "counts_per_torque": "cfgcpt"})
 
 
 def read_http(host: str, port: int = 80, timeout: float = 2.0) -> Calibration:
     url = f"http://{host}:{port}/netftapi2.xml"
     try:
         with urllib.request.urlopen(url, timeout=timeout) as r:
-            return parse_netftapi2(r.read())
+            body = r.read()
     except (urllib.error.URLError, OSError) as e:
         raise FTSensorError(f"calibration: GET {url} failed: {e}") from None
+    return parse_netftapi2(body, f"calibration from {url}")
 
 
 def read_tcp(host: str, port: int = codec.TCP_PORT, timeout: float = 2.0) -> Calibration:
@@ -145,9 +232,10 @@ def read_tcp(host: str, port: int = codec.TCP_PORT, timeout: float = 2.0) -> Cal
     except OSError as e:
         raise FTSensorError(f"calibration: READCALINFO from {host}:{port} failed: {e}") from None
     try:
-        return Calibration.from_calinfo(codec.unpack_calinfo(buf), "tcp")
+        info = codec.unpack_calinfo(buf)
     except codec.CodecError as e:
         raise FTSensorError(f"calibration: READCALINFO from {host}:{port}: {e}") from None
+    return Calibration.from_calinfo(info, "tcp", f"calibration from READCALINFO at {host}:{port}")
 
 
 def load(section: dict, timeout: float = 2.0) -> Calibration:

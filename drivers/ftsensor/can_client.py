@@ -2,9 +2,16 @@
 
 The box answers each request with one sample, so one thread polls at the configured rate
 (deadline-scheduled) and assembles the answer frames. A sample gets the same WrenchSample as over
-UDP: rdt_sequence is this client's answer counter (1, 2, ...), ft_sequence the box's sample number
-(16-bit in short data, unwrapped here), counts are in 32-bit count units (short data times the
-16-bit scale factors).
+UDP: rdt_sequence is this client's counter of accepted answers (1, 2, ...), ft_sequence the box's
+sample number (16-bit in short data, unwrapped here), counts are in 32-bit count units (short
+data times the 16-bit scale factors).
+
+Only data frames with the answer's standard IDs are taken (error, remote, extended and other IDs
+are counted `foreign_frames`). The box's sample number must advance (stream.SampleNumberCheck):
+an answer with the same number again (replayed or frozen) is counted `repeated_samples` and not
+handed on, one that steps back or jumps implausibly is a sequence fault (repeated: a stop). The
+stall check runs after every poll on the time since the last accepted answer, so answers that are
+rejected (malformed, repeated, faulty) never keep it quiet.
 """
 
 from __future__ import annotations
@@ -16,7 +23,10 @@ import can
 
 from . import codec
 from .calibration import Calibration
-from .stream import Delivery, FTSensorError
+from .stream import Delivery, FTSensorError, SampleNumberCheck
+
+# the Net F/T samples at up to 7000 Hz internally; a sample number may not advance faster
+MAX_BOX_RATE_HZ = 8000.0
 
 
 class CANClient:
@@ -34,17 +44,25 @@ class CANClient:
         stale_periods: int = 25,
         answer_timeout_s: float | None = None,
         bus: can.BusABC | None = None,
+        max_sequence_jump_s: float = 1.0,
+        sequence_faults_stop: int = 3,
     ):
         if data not in ("long", "short"):
             raise ValueError(f"data = {data!r}: must be 'long' or 'short'")
-        self.calibration = calibration
         self.base_id = int(base_id)
+        self.where = f"{interface}:{channel} base 0x{self.base_id:x}"
+        calibration.check(f"the calibration of the Net F/T on {self.where}")
+        self.calibration = calibration
         self.data = data
         self.rate_hz = float(rate_hz)
-        self.delivery = Delivery(rate_hz, queue_size, stale_periods)
+        self.delivery = Delivery(rate_hz, queue_size, stale_periods, sequence_faults_stop)
+        self.samples = SampleNumberCheck(
+            max(MAX_BOX_RATE_HZ, 2 * self.rate_hz),
+            max_sequence_jump_s,
+            bits=32 if data == "long" else 16,
+        )
         # a late answer only delays the next poll; a short timeout would just count it lost
         self.answer_timeout_s = answer_timeout_s or max(0.9 / rate_hz, 0.02)
-        self.where = f"{interface}:{channel} base 0x{self.base_id:x}"
         if bus is None:
             kwargs = {"interface": interface, "channel": channel}
             if bitrate and interface not in ("virtual",):
@@ -91,6 +109,7 @@ class CANClient:
         self._first.clear()
         self._answers = 0
         self._sample_last16 = None
+        self.samples.reset()
         self.delivery.reset_stream()
         self._streaming.set()
         if not self._first.wait(timeout_s):
@@ -123,7 +142,8 @@ class CANClient:
             **self.delivery.n,
             **self.n,
             "lost": self.n["timeouts"],
-            "duplicates": 0,
+            "duplicates": self.samples.repeated,
+            "repeated_samples": self.samples.repeated,
             "out_of_order": 0,
         }
 
@@ -148,9 +168,9 @@ class CANClient:
             frames = self._collect(offsets, time.monotonic() + self.answer_timeout_s)
             if frames is None:
                 self.n["timeouts"] += 1
-                self.delivery.check_stall()
             else:
                 self._handle(frames, time.monotonic_ns())
+            self.delivery.check_stall()  # since the last accepted answer, whatever came
             deadline += period
             now = time.monotonic_ns()
             if deadline < now - 10 * period:  # far behind (a stall): resynchronise, do not burst
@@ -169,7 +189,12 @@ class CANClient:
             if msg is None:
                 return None
             off = msg.arbitration_id - self.base_id
-            if msg.is_extended_id or off not in offsets:
+            if (
+                msg.is_extended_id
+                or msg.is_error_frame
+                or msg.is_remote_frame
+                or off not in offsets
+            ):
                 self.n["foreign_frames"] += 1
                 continue
             if off == offsets[0]:
@@ -185,19 +210,28 @@ class CANClient:
         try:
             if self.data == "long":
                 counts, status, sample = codec.unpack_can_long(frames)
+                raw = sample
             else:
-                c16, status, s16 = codec.unpack_can_short(frames)
+                c16, status, raw = codec.unpack_can_short(frames)
                 counts = tuple(c * s for c, s in zip(c16, self._scale, strict=True))
-                if self._sample_last16 is None:
-                    self._sample_unwrapped = s16
-                else:
-                    self._sample_unwrapped += (s16 - self._sample_last16) & 0xFFFF
-                self._sample_last16 = s16
-                sample = self._sample_unwrapped & 0xFFFFFFFF
         except codec.CodecError:
             d.n["malformed"] += 1
             return
         d.n["received"] += 1
+        check = self.samples
+        ok = check.accept(raw, t_recv_ns)
+        if check.fault is not None:
+            d.report_fault("sample number", check.fault, t_recv_ns)
+            check.fault = None
+        if not ok:
+            return
+        if self.data == "short":
+            if self._sample_last16 is None:
+                self._sample_unwrapped = raw
+            else:
+                self._sample_unwrapped += (raw - self._sample_last16) & 0xFFFF
+            self._sample_last16 = raw
+            sample = self._sample_unwrapped & 0xFFFFFFFF
         self._answers += 1
         k = self._to_si
         wrench = tuple(c * f for c, f in zip(counts, k, strict=True))

@@ -1,7 +1,7 @@
 """ATI Net F/T wire formats: RDT over UDP, the TCP 49151 interface, and the box's CAN frames.
 
 Pure bytes <-> values, no I/O. RDT and TCP are big-endian; the CAN frames are little-endian
-(ATI manual 9620-05-NET FT §10 and §15, see ../shared/docs/ati-netft.md). The mock reuses this
+(ATI manual 9620-05-NET FT §10 and §15; summarised in docs/protocols.md). The mock reuses this
 module, so every packer has its unpacker and both are tested byte for byte.
 """
 

@@ -39,6 +39,8 @@ class ForceSensor:
         start_retries: int = 10,
         start_retry_timeout_s: float = 0.1,
         stale_periods: int = 25,
+        max_sequence_jump_s: float = 1.0,
+        sequence_faults_stop: int = 3,
         can_interface: str = "socketcan",
         can_channel: str = "can0",
         can_bitrate: int | None = 500000,
@@ -81,6 +83,8 @@ class ForceSensor:
                 start_retries=start_retries,
                 start_retry_timeout_s=start_retry_timeout_s,
                 stale_periods=stale_periods,
+                max_sequence_jump_s=max_sequence_jump_s,
+                sequence_faults_stop=sequence_faults_stop,
             )
         else:
             from .can_client import CANClient
@@ -96,6 +100,8 @@ class ForceSensor:
                 queue_size=queue_size,
                 stale_periods=stale_periods,
                 bus=can_bus,
+                max_sequence_jump_s=max_sequence_jump_s,
+                sequence_faults_stop=sequence_faults_stop,
             )
         self._delivery = self._client.delivery
 
@@ -121,6 +127,8 @@ class ForceSensor:
             "start_retries": s.get("start_retries", 10),
             "start_retry_timeout_s": s.get("start_retry_timeout_s", 0.1),
             "stale_periods": s.get("stale_periods", 25),
+            "max_sequence_jump_s": s.get("max_sequence_jump_s", 1.0),
+            "sequence_faults_stop": s.get("sequence_faults_stop", 3),
             "can_interface": s.get("can_interface", "socketcan"),
             "can_channel": s.get("can_channel", "can0"),
             "can_bitrate": s.get("can_bitrate", 500000),
@@ -168,6 +176,24 @@ class ForceSensor:
     def add_stall_listener(self, fn: Callable[[dict], None]) -> None:
         """fn(info) runs in the receive thread when a stall opens ("stall") and ends ("resumed")."""
         self._delivery.stall_listeners.append(fn)
+
+    def add_fault_listener(self, fn: Callable[[dict], None]) -> None:
+        """fn(info) runs in the receive thread for each stream fault: kind "sequence" (an
+        implausible rdt_sequence / CAN sample number, never handed on; `stop` True when
+        `sequence_faults_stop` of them came within the stale period: the stream cannot be trusted,
+        trip the stop) or "resync" (the numbering really moved and is followed again); `detail`
+        says what came and what was expected."""
+        self._delivery.fault_listeners.append(fn)
+
+    @property
+    def faults(self) -> list[dict]:
+        """The latest stream faults (at most 256), oldest first."""
+        return list(self._delivery.faults)
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """(address, port) the RDT socket is bound to (None over CAN)."""
+        return getattr(self._client, "local_address", None)
 
     @property
     def counters(self) -> dict:

@@ -4,6 +4,15 @@ One receive thread owns the socket; it stamps each datagram with time.monotonic_
 drops duplicates and late records (counted), de-jitters, runs the listeners at once and queues
 the sample without ever waiting for a consumer. Commands are sent from the caller's thread on the
 same socket, so the box replies to the address the stream is read from.
+
+Only the box is listened to: the configured host is resolved once to an IPv4 address, and a
+datagram whose source is not exactly (that address, the box's RDT port) is counted `foreign` and
+dropped before it is parsed: it never reaches the sequence tracker, the clock fit, the listeners
+or the stall check. (The socket is not connect()ed: the kernel would then drop such datagrams
+unseen, and a count of them is what tells the operator that something else talks to the rig.)
+The socket is bound to the local interface that routes to the box, never to 0.0.0.0. An
+implausible rdt_sequence is a fault (stream.SequenceTracker), reported to the fault listeners, and
+the stall check runs on every pass of the loop on the time since the last *accepted* record.
 """
 
 from __future__ import annotations
@@ -15,6 +24,29 @@ import time
 from . import codec
 from .calibration import Calibration
 from .stream import Delivery, FTSensorError, SequenceTracker
+
+
+def resolve(host: str, port: int) -> str:
+    """The box's IPv4 address, resolved once (a name that resolves elsewhere later is ignored)."""
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as e:
+        raise FTSensorError(
+            f"ftsensor.host = {host!r}: cannot resolve it to an IPv4 address: {e}"
+        ) from None
+    if not infos:
+        raise FTSensorError(f"ftsensor.host = {host!r}: no IPv4 address")
+    return infos[0][4][0]
+
+
+def local_interface(ip: str, port: int) -> str:
+    """The local address the kernel routes to ip from (a connected UDP socket sends nothing)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect((ip, port))
+        except OSError as e:
+            raise FTSensorError(f"Net F/T at {ip}:{port}: no route to it ({e})") from None
+        return probe.getsockname()[0]
 
 
 class RDTClient:
@@ -34,22 +66,34 @@ class RDTClient:
         start_retries: int = 10,
         start_retry_timeout_s: float = 0.1,
         stale_periods: int = 25,
+        max_sequence_jump_s: float = 1.0,
+        sequence_faults_stop: int = 3,
     ):
         if mode not in ("realtime", "buffered"):
             raise ValueError(f"mode = {mode!r}: must be 'realtime' or 'buffered'")
+        calibration.check(f"the calibration of the Net F/T at {host}")
         self.address = (host, int(port))
+        self.peer = (resolve(host, int(port)), int(port))  # the only source records come from
         self.calibration = calibration
         self.mode = mode
         self.sample_count = int(sample_count)
         self.start_retries = int(start_retries)
         self.start_retry_timeout_s = float(start_retry_timeout_s)
-        self.delivery = Delivery(rate_hz, queue_size, stale_periods)
-        self.seq = SequenceTracker()
+        self.delivery = Delivery(rate_hz, queue_size, stale_periods, sequence_faults_stop)
+        # a forward jump of more than max_sequence_jump_s of records (beyond what the time since
+        # the last accepted record could have lost) is no loss burst: a fault
+        self.seq = SequenceTracker(
+            max_jump=max(int(rate_hz * max_sequence_jump_s), codec.MAX_BUFFERED_RECORDS),
+            period_ns=self.delivery.period_ns,
+        )
+        self.foreign = 0
         self._to_si = calibration.to_si
+        local = local_interface(*self.peer)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
         self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-        self._sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else host, 0))
+        self._sock.bind((local, 0))
+        self.local_address: tuple[str, int] = self._sock.getsockname()
         self._sock.settimeout(min(0.05, max(0.002, self.delivery.stale_ns / 4e9)))
         self._first = threading.Event()
         self._closing = threading.Event()
@@ -64,7 +108,7 @@ class RDTClient:
 
     def _send(self, command: int, count: int = 0) -> None:
         try:
-            self._sock.sendto(codec.pack_request(command, count), self.address)
+            self._sock.sendto(codec.pack_request(command, count), self.peer)
         except OSError as e:
             self.send_errors += 1
             raise FTSensorError(
@@ -114,21 +158,30 @@ class RDTClient:
 
     def _run(self) -> None:
         sock = self._sock
+        peer = self.peer
+        check_stall = self.delivery.check_stall
         while not self._closing.is_set():
             try:
                 data, addr = sock.recvfrom(65536)
             except TimeoutError:
-                if self._streaming:
-                    self.delivery.check_stall()
+                if self._streaming and self._seen_epoch == self._epoch:
+                    check_stall()
                 continue
             except OSError:
                 if self._closing.is_set():
                     return
                 continue
-            self.handle_datagram(data, time.monotonic_ns())
+            t = time.monotonic_ns()
+            if addr == peer:
+                self.handle_datagram(data, t)
+            else:
+                self.foreign += 1  # not the box: never parsed, never a sign of life
+            if self._streaming and self._seen_epoch == self._epoch:  # this stream has begun
+                check_stall(t)  # on the time since the last accepted record, whatever came
 
     def handle_datagram(self, data: bytes, t_recv_ns: int) -> None:
-        """The receive path for one datagram (public so the benchmark can time it alone)."""
+        """The receive path for one datagram from the box (public so the benchmark can time it
+        alone); the source check is the receive loop's."""
         d = self.delivery
         if self._seen_epoch != self._epoch:
             self._seen_epoch = self._epoch
@@ -139,10 +192,15 @@ class RDTClient:
             d.n["malformed"] += 1
             return
         k = self._to_si
-        accept = self.seq.accept
+        tracker = self.seq
+        accept = tracker.accept
         for v in codec.RECORD.iter_unpack(data):
             d.n["received"] += 1
-            if not accept(v[0]):
+            ok = accept(v[0], t_recv_ns)
+            if tracker.fault is not None:
+                d.report_fault("rdt_sequence", tracker.fault, t_recv_ns)
+                tracker.fault = None
+            if not ok:
                 continue
             counts = v[3:9]
             wrench = (
@@ -154,8 +212,8 @@ class RDTClient:
                 counts[5] * k[5],
             )
             d.deliver(t_recv_ns, v[0], v[1], v[2], counts, wrench)
-        if not self._first.is_set():
-            self._first.set()
+            if not self._first.is_set():
+                self._first.set()  # start() returns on the first *accepted* record
 
     def counters(self) -> dict:
         s = self.seq
@@ -164,5 +222,6 @@ class RDTClient:
             "lost": s.lost,
             "duplicates": s.duplicates,
             "out_of_order": s.out_of_order,
+            "foreign": self.foreign,
             "send_errors": self.send_errors,
         }

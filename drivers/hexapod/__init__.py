@@ -1,9 +1,17 @@
 """PI C-887 hexapod controller (H-820) over GCS 2.0: pure codec, transports, client, driver."""
 
-from .client import GcsClient, GcsError, GcsTimeout, HexapodConnectionLost, HexapodError
-from .codec import AXES, ProtocolError
+from .client import (
+    GcsClient,
+    GcsError,
+    GcsTimeout,
+    HexapodConnectionLost,
+    HexapodError,
+    StopNotDelivered,
+)
+from .codec import AXES
 from .driver import Hexapod, Pose, WorkspaceError, as_axes
-from .transport import ConnectionLost, open_transport
+from .errors import ProtocolError
+from .transport import ConnectionLost, WriteTimeout, open_transport
 
 __all__ = [
     "AXES",
@@ -16,7 +24,9 @@ __all__ = [
     "HexapodError",
     "Pose",
     "ProtocolError",
+    "StopNotDelivered",
     "WorkspaceError",
+    "WriteTimeout",
     "as_axes",
     "open_transport",
 ]

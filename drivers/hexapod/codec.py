@@ -1,16 +1,26 @@
 """GCS 2.0 wire format (pure: bytes <-> values, no I/O), shared by the client and the C-887 mock.
 
-Framing follows what PIPython sends and accepts (docs: gcs-hexapod.md §1-2): commands end in LF,
+Framing follows what PIPython sends and accepts (docs/protocols.md, Framing): commands end in LF,
 single-character commands (#5, #7, #24 ...) go bare, answers end in LF and every line of a
 multi-line answer but the last ends in space+LF.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 
+from .errors import ProtocolError
+
 ENCODING = "cp1252"  # PIPython's PI_CONTROLLER_CODEPAGE
+
+# Bounds on what the client buffers for one answer. A GCS answer line is short (an axis value, an
+# error code, one HLP? entry: well under 200 bytes); the longest answer the driver asks for is HLP?
+# (a few KiB on a C-887). Past either bound the controller is not speaking GCS, and the client
+# raises ProtocolError instead of buffering until its read timeout.
+MAX_LINE_BYTES = 4096  # one line without its LF
+MAX_ANSWER_BYTES = 65536  # one whole answer, every line of a multi-line answer included
 AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
 PIVOT_AXES: tuple[str, ...] = ("R", "S", "T")
 
@@ -29,7 +39,7 @@ SINGLE_CHAR: dict[str, bytes] = {
 SINGLE_CHAR_NAME: dict[int, str] = {v[0]: k for k, v in SINGLE_CHAR.items()}
 READY, BUSY = 0xB1, 0xB0
 
-# The GCS error table: code -> (name, text), from PIPython's gcserror.py (gcs-hexapod.md §1.4).
+# The GCS error table: code -> (name, text), from PIPython's gcserror.py (docs/protocols.md, Errors).
 ERRORS: dict[int, tuple[str, str]] = {
     0: ("E0_PI_CNTR_NO_ERROR", "No error"),
     1: ("E1_PI_CNTR_PARAM_SYNTAX", "Parameter syntax error"),
@@ -103,13 +113,10 @@ def error_info(code: int) -> tuple[str, str]:
     return ERRORS.get(code, (f"E{code}_UNKNOWN", f"Unknown GCS error {code}"))
 
 
-class ProtocolError(ValueError):
-    """An answer that does not follow GCS framing or cannot be parsed as the expected type."""
-
-
 # ---------------------------------------------------------------- formatting (client side)
 
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INT = re.compile(r"[+-]?[0-9]{1,18}")  # int64 range; int() of a 5000-digit token is a ValueError
 
 
 def format_value(v: object) -> str:
@@ -149,9 +156,12 @@ def answer_complete(buf: bytes) -> bool:
     return len(buf) >= 1 and buf.endswith(b"\n") and (len(buf) == 1 or buf[-2:-1] != b" ")
 
 
-def split_answer(buf: bytes) -> tuple[bytes | None, bytes]:
-    """(first complete answer, rest) of a receive buffer; (None, buf) while incomplete."""
-    start = 0
+def split_answer(buf: bytes, start: int = 0) -> tuple[bytes | None, bytes]:
+    """(first complete answer, rest) of a receive buffer; (None, buf) while incomplete.
+
+    `start`: where to resume looking for the answer's end (the length of the buffer the last
+    time it was incomplete), so feeding an answer in small pieces stays linear.
+    """
     while True:
         i = buf.find(b"\n", start)
         if i < 0:
@@ -164,30 +174,41 @@ def split_answer(buf: bytes) -> tuple[bytes | None, bytes]:
 def answer_lines(answer: bytes) -> list[str]:
     """The lines of one complete answer, without the space+LF continuation marks."""
     if not answer_complete(answer):
-        raise ProtocolError(f"incomplete answer {answer!r}")
-    text = answer.decode(ENCODING)[:-1]
+        raise ProtocolError(f"incomplete answer {answer[:80]!r}")
+    try:
+        text = answer.decode(ENCODING)[:-1]
+    except UnicodeDecodeError as e:
+        raise ProtocolError(
+            f"answer {answer[:80]!r} is not {ENCODING} text (byte {answer[e.start]:#04x} at {e.start})"
+        ) from None
     if "\r" in text:
-        raise ProtocolError(f"CR in answer {answer!r}")
+        raise ProtocolError(f"CR in answer {answer[:80]!r}")
     lines = text.split("\n")
     for line in lines[:-1]:
         if not line.endswith(" "):
-            raise ProtocolError(f"line {line!r} of a multi-line answer lacks the space before LF")
+            raise ProtocolError(
+                f"line {line[:80]!r} of a multi-line answer lacks the space before LF"
+            )
     return [line[:-1] for line in lines[:-1]] + [lines[-1]]
 
 
 def parse_number(token: str) -> float:
-    """A GCS number: int, decimal or exponent; nothing else (no 'nan', 'inf', '1_0')."""
+    """A finite GCS number: int, decimal or exponent; nothing else (no 'nan', 'inf', '1_0', and
+    no '1e999', which float() would make infinite)."""
     t = token.strip()
     if not _NUMBER.fullmatch(t):
-        raise ProtocolError(f"{token!r} is not a number")
-    return float(t)
+        raise ProtocolError(f"{token[:80]!r} is not a number")
+    value = float(t)
+    if not math.isfinite(value):
+        raise ProtocolError(f"{token[:80]!r} is not a finite number")
+    return value
 
 
 def parse_float(answer: bytes) -> float:
     """A bare-number answer (VLS?, CSV?)."""
     lines = answer_lines(answer)
     if len(lines) != 1:
-        raise ProtocolError(f"expected one number, got {answer!r}")
+        raise ProtocolError(f"expected one number, got {answer[:80]!r}")
     return parse_number(lines[0])
 
 
@@ -195,8 +216,8 @@ def parse_int(answer: bytes) -> int:
     """A bare-integer answer (ERR?)."""
     lines = answer_lines(answer)
     t = lines[0].strip()
-    if len(lines) != 1 or not re.fullmatch(r"[+-]?\d+", t):
-        raise ProtocolError(f"expected one integer, got {answer!r}")
+    if len(lines) != 1 or not _INT.fullmatch(t):
+        raise ProtocolError(f"expected one integer, got {answer[:80]!r}")
     return int(t)
 
 
@@ -206,7 +227,7 @@ def parse_bool_token(token: str) -> bool:
         return True
     if t in ("0", "False"):
         return False
-    raise ProtocolError(f"{token!r} is not a GCS boolean (0/1)")
+    raise ProtocolError(f"{token[:80]!r} is not a GCS boolean (0/1)")
 
 
 def parse_axis_values(
@@ -224,7 +245,7 @@ def parse_axis_values(
     for i, row in enumerate(rows):
         name, sep, value = row.partition("=")
         if not sep:
-            raise ProtocolError(f"row {row!r} is not AXIS=value")
+            raise ProtocolError(f"row {row[:80]!r} is not AXIS=value")
         key = axes[i] if axes is not None else name.strip()
         out[key] = parse_bool_token(value) if kind is bool else parse_number(value)
     return out
@@ -234,8 +255,8 @@ def parse_mask(answer: bytes, axes: Sequence[str] = AXES) -> dict[str, bool]:
     """`#5`: hex bit mask, bit i = axis i of SAI? ALL."""
     lines = answer_lines(answer)
     t = lines[0].strip()
-    if len(lines) != 1 or not re.fullmatch(r"(0[xX])?[0-9A-Fa-f]+", t):
-        raise ProtocolError(f"expected a hex bit mask, got {answer!r}")
+    if len(lines) != 1 or not re.fullmatch(r"(0[xX])?[0-9A-Fa-f]{1,16}", t):
+        raise ProtocolError(f"expected a hex bit mask, got {answer[:80]!r}")
     value = int(t, 16)
     return {ax: bool(value >> i & 1) for i, ax in enumerate(axes)}
 
@@ -247,7 +268,7 @@ def parse_ready(answer: bytes) -> bool:
         return True
     if body == bytes([BUSY]):
         return False
-    raise ProtocolError(f"#7 answer {answer!r} is neither 0xB1 nor 0xB0")
+    raise ProtocolError(f"#7 answer {answer[:80]!r} is neither 0xB1 nor 0xB0")
 
 
 def parse_words(answer: bytes) -> list[str]:

@@ -12,8 +12,14 @@ from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 from . import codec
-from .client import GcsClient, GcsError, HexapodConnectionLost, HexapodError
-from .transport import Transport
+from .client import (
+    DEFAULT_STOP_TIMEOUT_S,
+    GcsClient,
+    GcsError,
+    HexapodConnectionLost,
+    HexapodError,
+)
+from .transport import DEFAULT_WRITE_TIMEOUT_S, Transport
 
 AXES = codec.AXES
 USED_COMMANDS = ("MOV", "MVR", "MOV?", "POS?", "ONT?", "#5", "#7", "#24", "HLT", "FRF", "FRF?")
@@ -78,9 +84,18 @@ class Hexapod:
         max_velocity: float = math.inf,
         reference_timeout_s: float = 120.0,
         poll_interval_s: float = 0.02,
+        write_timeout_s: float = DEFAULT_WRITE_TIMEOUT_S,
+        stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_S,
     ):
         self.url = url if isinstance(url, str) else url.url
-        self.client = GcsClient(url, read_timeout_s, check_errors, connect_timeout_s)
+        self.client = GcsClient(
+            url,
+            read_timeout_s,
+            check_errors,
+            connect_timeout_s,
+            write_timeout_s=write_timeout_s,
+            stop_timeout_s=stop_timeout_s,
+        )
         self.config_min = tuple(float(v) for v in workspace_min)
         self.config_max = tuple(float(v) for v in workspace_max)
         if len(self.config_min) != 6 or len(self.config_max) != 6:
@@ -103,6 +118,8 @@ class Hexapod:
             workspace_max=section["workspace_max"],
             max_velocity=section["max_velocity"],
             reference_timeout_s=section["reference_timeout_s"],
+            write_timeout_s=section.get("write_timeout_s", DEFAULT_WRITE_TIMEOUT_S),
+            stop_timeout_s=section.get("stop_timeout_s", DEFAULT_STOP_TIMEOUT_S),
         )
 
     # ------------------------------------------------------------------ link
@@ -146,7 +163,7 @@ class Hexapod:
         if missing:
             raise HexapodError(f"controller {idn!r} lacks hexapod axes {missing} (SAI? = {axes})")
         commands = codec.parse_help(self._q("HLP?"))
-        # kept, not enforced: the real C-887 HLP? text is unconfirmed (gcs-hexapod.md §7)
+        # kept, not enforced: the real C-887 HLP? text is unconfirmed (docs/protocols.md, Unconfirmed)
         missing_cmds = [c for c in USED_COMMANDS if c not in commands]
         self.info = {
             "csv": csv,
@@ -294,7 +311,8 @@ class Hexapod:
         self._c("HLT", expect=10)
 
     def stop_now(self) -> None:
-        """#24 written at once, from any thread, even while another thread waits on a query."""
+        """#24 written at once, from any thread, even while another thread waits on a query or
+        a write cannot leave; bounded by stop_timeout_s, else StopNotDelivered (GcsClient)."""
         self.client.stop_now()
 
     def error(self) -> int:

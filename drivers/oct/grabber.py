@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 log = logging.getLogger("drivers.oct")
+LOG_INTERVAL_S = 1.0  # at most one log line per event kind per second (with the count since)
 
 
 class Volume(NamedTuple):
@@ -72,6 +73,7 @@ class FrameGrabber:
             "listener_errors": 0,
         }
         self.events: deque[tuple[int, str, str]] = deque(maxlen=1000)
+        self._logged: dict[str, list] = {}  # kind -> [monotonic time of its last line, not logged]
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> FrameGrabber:
@@ -92,6 +94,7 @@ class FrameGrabber:
         self._thread = None
         with self._cond:
             self._cond.notify_all()
+        self._flush_log()
 
     def close(self) -> None:
         self.stop()
@@ -162,13 +165,33 @@ class FrameGrabber:
 
     def _event(self, kind: str, detail: str) -> None:
         self.events.append((time.monotonic_ns(), kind, detail))
-        level = logging.INFO if kind in ("connected", "reconnected") else logging.WARNING
-        log.log(level, "%s: %s: %s", type(self).__name__, kind, detail)
+        self._log_event(kind, detail)
         for fn in list(self._event_listeners):
             try:
                 fn(kind, detail)
             except Exception:
                 self.counters["listener_errors"] += 1
+
+    def _log_event(self, kind: str, detail: str) -> None:
+        """One line per kind per LOG_INTERVAL_S: a stream of bad frames must not flood stderr.
+        The next line says how many were not logged; stop() logs what is left."""
+        now = time.monotonic()
+        state = self._logged.setdefault(kind, [-float("inf"), 0])
+        if now - state[0] < LOG_INTERVAL_S:
+            state[1] += 1
+            return
+        more = f" (and {state[1]} more {kind} not logged since)" if state[1] else ""
+        state[0], state[1] = now, 0
+        level = logging.INFO if kind in ("connected", "reconnected") else logging.WARNING
+        log.log(level, "%s: %s: %s%s", type(self).__name__, kind, detail, more)
+
+    def _flush_log(self) -> None:
+        for kind, state in self._logged.items():
+            if state[1]:
+                log.warning(
+                    "%s: %s: %d more not logged (see counters)", type(self).__name__, kind, state[1]
+                )
+                state[1] = 0
 
     def _track_index(self, frame_index: int) -> bool:
         """Count gaps; a frame_index that goes backwards is a device restart (returns True)."""

@@ -123,33 +123,94 @@ def encode_frame(frame_index: int, t_device_ns: int, data: np.ndarray) -> bytes:
     return head + bytes(payload) + crc
 
 
+REJECT_REASONS = (
+    "garbage",  # bytes between frames that are not a frame
+    "version",
+    "header_len",
+    "header_crc",
+    "header",  # ndim or dtype code out of the protocol
+    "wrong_shape",  # a valid header of another shape or dtype than the configured one
+    "payload_len",  # payload_len is not prod(shape) * itemsize
+    "too_large",  # payload_len over the decoder's bound
+    "payload_crc",
+)
+
+
 class Decoder:
     """Incremental decoder: feed() received bytes, get whole, checked frames back.
 
     A frame whose header or payload fails its check is rejected and counted once in `corrupted`;
     the decoder then scans forward for the next magic (`skipped_bytes` counts what it threw away).
     Bytes that are not a frame start while the decoder is in sync count as one corruption too.
+    A header whose CRC holds is a frame start: what is wrong with it counts anew.
+
+    Given the configured `shape` and `dtype`, a header of any other shape or dtype is rejected
+    as soon as the header is in (counted in `wrong_shape`, each one), and no payload is ever
+    waited for beyond prod(shape) * itemsize: the claimed payload of a rejected header is never
+    buffered, the decoder resyncs at the next magic. After each feed() the decoder holds less
+    than `max_frame_bytes` (the chunk being fed comes on top while it is decoded). Every counted
+    reject is in `rejects` by reason (REJECT_REASONS), and the latest ones (at most 64, with the
+    count of the others) wait in take_rejects() for the caller to report.
 
     feed(data, t_ns) may tag each chunk with its receive time; a frame then carries, as
     t_start_ns, the tag of the chunk its first byte came in (a frame grabber stamps the frame's
     start, not the end of a megabyte-long transfer).
     """
 
-    def __init__(self, max_payload: int = MAX_PAYLOAD):
-        self.max_payload = max_payload
+    def __init__(
+        self,
+        max_payload: int = MAX_PAYLOAD,
+        shape: tuple[int, ...] | None = None,
+        dtype: np.dtype | str | None = None,
+    ):
+        self.shape = None if shape is None else tuple(int(n) for n in shape)
+        self.dtype_code = None if dtype is None else dtype_code(dtype)
+        if self.shape is not None:
+            if not 1 <= len(self.shape) <= MAX_NDIM or min(self.shape) < 1:
+                raise ProtocolError(f"shape = {self.shape}: must be 1..{MAX_NDIM} sizes >= 1")
+            itemsize = max(d.itemsize for d in DTYPES.values())
+            if self.dtype_code is not None:
+                itemsize = DTYPES[self.dtype_code].itemsize
+            max_payload = min(max_payload, int(np.prod(self.shape, dtype=np.int64)) * itemsize)
+        self.max_payload = int(max_payload)
         self._buf = bytearray()
         self._base = 0  # stream offset of _buf[0]
         self._marks: deque[tuple[int, int]] = deque()  # (stream offset after a chunk, its t_ns)
         self._in_sync = True
         self.frames = 0
         self.corrupted = 0
+        self.wrong_shape = 0
         self.skipped_bytes = 0
+        self.rejects: dict[str, int] = {}
+        self._recent: deque[tuple[str, str]] = deque(maxlen=64)
+        self._recent_more: dict[str, int] = {}
         self.last_error: str | None = None
 
     @property
     def buffered(self) -> int:
         """Bytes held waiting for the rest of a frame (lost if the connection drops)."""
         return len(self._buf)
+
+    @property
+    def max_frame_bytes(self) -> int:
+        """The longest frame this decoder waits for (header, payload bound, payload CRC)."""
+        ndim = MAX_NDIM if self.shape is None else len(self.shape)
+        return header_len(ndim) + self.max_payload + 4
+
+    def take_rejects(self) -> tuple[list[tuple[str, str]], dict[str, int]]:
+        """The (reason, detail) of the counted rejects since the last call (the last 64), and
+        how many more there were by reason."""
+        out, more = list(self._recent), self._recent_more
+        self._recent.clear()
+        self._recent_more = {}
+        return out, more
+
+    def _count(self, reason: str, why: str) -> None:
+        self.rejects[reason] = self.rejects.get(reason, 0) + 1
+        if len(self._recent) == self._recent.maxlen:
+            old = self._recent[0][0]
+            self._recent_more[old] = self._recent_more.get(old, 0) + 1
+        self._recent.append((reason, why))
 
     def reset(self) -> None:
         """Forget a partial frame (after a reconnect the stream starts at a frame boundary)."""
@@ -168,9 +229,13 @@ class Decoder:
         """The tag of the chunk that holds _buf[0]."""
         return self._marks[0][1] if self._marks else None
 
-    def _reject(self, why: str) -> None:
-        if self._in_sync:
-            self.corrupted += 1
+    def _reject(self, reason: str, why: str) -> None:
+        if self._in_sync:  # once per run of bad bytes; a header whose CRC holds starts a new one
+            if reason == "wrong_shape":
+                self.wrong_shape += 1
+            else:
+                self.corrupted += 1
+            self._count(reason, why)
         self._in_sync = False
         self.last_error = why
         self._consume(1)  # the magic itself; the next scan finds the following one
@@ -196,35 +261,36 @@ class Decoder:
                 return out
             version, hlen = struct.unpack_from("<HH", buf, 4)
             if version != VERSION:
-                self._reject(f"version = {version}: this decoder reads version {VERSION}")
+                self._reject(
+                    "version", f"version = {version}: this decoder reads version {VERSION}"
+                )
                 continue
             if not header_len(1) <= hlen <= header_len(MAX_NDIM) or (hlen - _FIXED.size) % 4:
-                self._reject(f"header_len = {hlen}: must be 40 + 4*ndim, ndim 1..{MAX_NDIM}")
+                self._reject(
+                    "header_len", f"header_len = {hlen}: must be 40 + 4*ndim, ndim 1..{MAX_NDIM}"
+                )
                 continue
             if len(buf) < hlen:
                 return out
             (crc,) = _U32.unpack_from(buf, hlen - 4)
             if zlib.crc32(memoryview(buf)[: hlen - 4]) != crc:
-                self._reject("header CRC32 mismatch")
+                self._reject("header_crc", "header CRC32 mismatch")
                 continue
             _, _, _, index, t_dev, plen, code, ndim, _ = _FIXED.unpack_from(buf, 0)
-            error = self._check_header(hlen, plen, code, ndim)
-            if error is None:
-                shape = struct.unpack_from(f"<{ndim}I", buf, _FIXED.size)
-                expect = int(np.prod(shape, dtype=np.int64)) * DTYPES[code].itemsize
-                if plen != expect:
-                    error = f"payload_len = {plen}: shape {shape} of {DTYPES[code]} needs {expect}"
-            if error is not None:
-                self._reject(error)
+            self._in_sync = True  # a real header: whatever is wrong with it is a new reject
+            rejected = self._check_header(index, hlen, plen, code, ndim, buf)
+            if rejected is not None:
+                self._reject(*rejected)
                 continue
+            shape = struct.unpack_from(f"<{ndim}I", buf, _FIXED.size)
             end = hlen + plen
             if len(buf) < end + 4:
-                return out
+                return out  # at most max_frame_bytes: plen was bounded above
             (pcrc,) = _U32.unpack_from(buf, end)
-            payload = bytes(memoryview(buf)[hlen:end])
-            if zlib.crc32(payload) != pcrc:
-                self._reject(f"payload CRC32 mismatch (frame_index {index})")
+            if zlib.crc32(memoryview(buf)[hlen:end]) != pcrc:
+                self._reject("payload_crc", f"payload CRC32 mismatch (frame_index {index})")
                 continue
+            payload = bytes(memoryview(buf)[hlen:end])
             t_start = self._start_time()
             self._consume(end + 4)
             self._in_sync = True
@@ -232,19 +298,39 @@ class Decoder:
             data = np.frombuffer(payload, dtype=DTYPES[code]).reshape(shape)
             out.append(Frame(index, t_dev, data, t_start))
 
-    def _check_header(self, hlen: int, plen: int, code: int, ndim: int) -> str | None:
+    def _check_header(
+        self, index: int, hlen: int, plen: int, code: int, ndim: int, buf: bytearray
+    ) -> tuple[str, str] | None:
+        """(reason, why) when a header whose CRC holds must still be rejected, before any of
+        its payload is waited for."""
         if not 1 <= ndim <= MAX_NDIM or hlen != header_len(ndim):
-            return f"ndim = {ndim}: must be 1..{MAX_NDIM} and match header_len {hlen}"
+            return "header", f"ndim = {ndim}: must be 1..{MAX_NDIM} and match header_len {hlen}"
         if code not in DTYPES:
-            return f"dtype = {code}: must be one of {sorted(DTYPES)}"
+            return "header", f"dtype = {code}: must be one of {sorted(DTYPES)}"
+        shape = struct.unpack_from(f"<{ndim}I", buf, _FIXED.size)
+        if (self.shape is not None and shape != self.shape) or (
+            self.dtype_code is not None and code != self.dtype_code
+        ):
+            want = DTYPES[self.dtype_code] if self.dtype_code is not None else "any dtype"
+            return "wrong_shape", (
+                f"frame_index {index}: shape {shape} {DTYPES[code]} (payload_len {plen}), "
+                f"configured {self.shape or 'any shape'} {want}"
+            )
+        expect = int(np.prod(shape, dtype=np.int64)) * DTYPES[code].itemsize
+        if plen != expect:
+            return (
+                "payload_len",
+                f"payload_len = {plen}: shape {shape} of {DTYPES[code]} needs {expect}",
+            )
         if plen > self.max_payload:
-            return f"payload_len = {plen}: must be <= {self.max_payload}"
+            return "too_large", f"payload_len = {plen}: must be <= {self.max_payload}"
         return None
 
     def _garbage(self, n: int) -> None:
         if self._in_sync:
             self.corrupted += 1
             self.last_error = f"{n} bytes between frames that are not a frame"
+            self._count("garbage", self.last_error)
         self._in_sync = False
         self._consume(n)
         self.skipped_bytes += n

@@ -195,7 +195,9 @@ class StreamGrabber(FrameGrabber):
         self.reconnect_backoff_s = float(reconnect_backoff_s)
         self.reconnect_max_s = float(reconnect_max_s)
         self.clock = SendTimeFit(self._gate_ns())
-        self._decoder = Decoder()
+        # bounded by the configured volume: a header of another shape (or a larger claimed
+        # payload) is rejected before its payload is read, never buffered
+        self._decoder = Decoder(shape=self.shape, dtype=self.dtype)
         self._sock: socket.socket | None = None
         self._sock_lock = threading.Lock()
         self.connected = False
@@ -280,16 +282,25 @@ class StreamGrabber(FrameGrabber):
                 continue
             t_recv = time.monotonic_ns()
             self.counters["bytes"] += n
-            before = self._decoder.corrupted
-            frames = self._decoder.feed(view[:n], t_recv)
-            if self._decoder.corrupted != before:
-                self.counters["corrupted"] += self._decoder.corrupted - before
-                self._event("corrupted", self._decoder.last_error or "corrupted frame")
+            dec = self._decoder
+            corrupted, wrong = dec.corrupted, dec.wrong_shape
+            frames = dec.feed(view[:n], t_recv)
+            self.counters["corrupted"] += dec.corrupted - corrupted
+            self.counters["wrong_shape"] += dec.wrong_shape - wrong
+            told, untold = dec.take_rejects()
+            for reason, n in untold.items():  # a flood of bad frames: one event for the oldest
+                kind = "wrong_shape" if reason == "wrong_shape" else "corrupted"
+                self._event(kind, f"{n} more frames rejected ({reason}) in one receive")
+            for reason, why in told:
+                kind = "wrong_shape" if reason == "wrong_shape" else "corrupted"
+                if kind == "wrong_shape":
+                    self.last_error = why
+                self._event(kind, why)
             for f in frames:
                 self._frame(f, t_recv if f.t_start_ns is None else f.t_start_ns)
 
     def _frame(self, f, t_recv: int) -> None:
-        if f.data.shape != self.shape or f.data.dtype != self.dtype:
+        if f.data.shape != self.shape or f.data.dtype != self.dtype:  # the decoder rejects these
             self.counters["wrong_shape"] += 1
             self.last_error = (
                 f"frame_index {f.frame_index}: shape {f.data.shape} {f.data.dtype}, "

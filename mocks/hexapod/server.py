@@ -1,7 +1,11 @@
 """A GCS 2.0 C-887 controller on TCP and on a pseudo-terminal (RS-232), PIPython-compatible.
 
 One I/O thread serves every link with a selector (non-blocking sockets, per-link output
-buffers), so a client that stops reading never stalls the others. Framing per gcs-hexapod.md
+buffers), so a client that stops reading never stalls the others. What a link buffers is bounded:
+an unfinished line past MAX_LINE is dropped (error 3), and once MAX_OUTBUF bytes of answers wait
+for a client that does not read them, the mock stops reading that link (as a controller whose
+send buffer is full would) until they drain, so a client pipelining queries it never reads costs
+bounded memory and loses no answer. Framing per docs/protocols.md
 §1-2: commands end at LF or are single bytes < 0x20; a failed query stays silent and only sets
 the link's error; ERR? reads and clears it. Each link (TCP client, pty) has its own error
 register, so a second client never reads another's error; motion is shared by all. Nothing a client sends can crash the server: every
@@ -16,6 +20,7 @@ import socket
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -26,6 +31,7 @@ from drivers.hexapod import codec
 from .motion import AXES, MotionModel
 
 MAX_LINE = 4096  # bytes without LF before the controller reports a buffer overrun (error 3)
+MAX_OUTBUF = 262144  # answers waiting for a client that does not read them: stop reading it
 
 HELP: list[tuple[str, str]] = [
     ("*IDN?", "Get Device Identification"),
@@ -72,6 +78,7 @@ class _Link:
         self.fileobj = fileobj
         self.inbuf = b""
         self.outbuf = b""
+        self.pending: deque[tuple[int, bytes]] = deque()  # (t_recv_ns, command) not yet served
         self.error = 0
 
 
@@ -313,28 +320,46 @@ class HexapodMock:
         if len(link.inbuf) > MAX_LINE:
             link.inbuf = b""
             link.error = 3
-        for raw in commands:
-            answer = self.handle(raw, t_recv, link)
-            if answer:
-                link.outbuf += answer
-        if link.outbuf:
-            self._flush(link)
+        link.pending.extend((t_recv, raw) for raw in commands)
+        self._serve(link)
+
+    def _serve(self, link: _Link) -> None:
+        """Answer pending commands while the link's unread answers stay under MAX_OUTBUF, and
+        send them; stops when everything is served or the client's socket is full."""
+        while True:
+            while link.pending and len(link.outbuf) < MAX_OUTBUF:
+                t_recv, raw = link.pending.popleft()
+                answer = self.handle(raw, t_recv, link)
+                if answer:
+                    link.outbuf += answer
+            if not link.outbuf:
+                break
+            try:
+                if link.kind == "tcp":
+                    n = link.fileobj.send(link.outbuf)
+                else:
+                    n = os.write(link.fileobj, link.outbuf)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError:
+                self._drop(link)
+                return
+            link.outbuf = link.outbuf[n:]
+            if not n or not link.pending:
+                break
+        self._watch(link)
+
+    def _watch(self, link: _Link) -> None:
+        """Read while no command is held back; write while answers wait."""
+        assert self._sel is not None
+        want = (0 if link.pending else selectors.EVENT_READ) | (
+            selectors.EVENT_WRITE if link.outbuf else 0
+        )
+        self._sel.modify(link.fileobj, want or selectors.EVENT_READ, link)
 
     def _flush(self, link: _Link) -> None:
-        assert self._sel is not None
-        try:
-            if link.kind == "tcp":
-                n = link.fileobj.send(link.outbuf)
-            else:
-                n = os.write(link.fileobj, link.outbuf)
-        except (BlockingIOError, InterruptedError):
-            n = 0
-        except OSError:
-            self._drop(link)
-            return
-        link.outbuf = link.outbuf[n:]
-        want = selectors.EVENT_READ | (selectors.EVENT_WRITE if link.outbuf else 0)
-        self._sel.modify(link.fileobj, want, link)
+        """The client's socket has room again: send, and answer what was held back."""
+        self._serve(link)
 
     # ------------------------------------------------------------------ commands
     def handle(self, raw: bytes, t_ns: int, link: _Link) -> bytes | None:

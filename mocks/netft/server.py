@@ -11,7 +11,15 @@ every record the device sent, including those the link then loses or corrupts.
 Faults (constructor keywords or set_faults(), thread-safe): loss, reorder, duplicate (rates per
 datagram), jitter_ns (extra uniform delay in [0, 2*jitter_ns]), corrupt (rate: the datagram is
 truncated so it is no longer a whole number of records), stall_ms (the box stops output for that
-long from now; its ticks are not sent and take no rdt_sequence). `stats` counts what it did.
+long from now; its ticks are not sent and take no rdt_sequence), rdt_jump (the box's rdt_sequence
+jumps by that many from the next record on, as a box with a corrupted or restarted counter would).
+`stats` counts what it did.
+
+Hostile-network and broken-box knobs for the driver's tests: `inject(records)` sends extra records
+from the box's own RDT socket to the streaming client (a datagram that is not the box's reading,
+e.g. an implausible rdt_sequence), and `served_calibration` overrides what the box serves as its
+calibration: XML tags of /netftapi2.xml (`{"cfgcpf": "nan"}`) and CalInfo fields of READCALINFO
+(`{"counts_per_force": 0}`), so a broken calibration reaches the driver through the real wire.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ from mocks.clock import DeviceClock
 
 FORCE_RANGE_N = 36.0  # Nano43 SI-36-0.5
 TORQUE_RANGE_NM = 0.5
-FAULTS = ("loss", "reorder", "duplicate", "jitter_ns", "corrupt", "stall_ms")
+FAULTS = ("loss", "reorder", "duplicate", "jitter_ns", "corrupt", "stall_ms", "rdt_jump")
 
 
 def default_wrench(t_ns: int) -> np.ndarray:
@@ -67,6 +75,7 @@ class NetFTMock:
         can_interface: str | None = None,
         can_channel: str | None = None,
         can_base_id: int = 1,
+        served_calibration: dict | None = None,
         **faults,
     ):
         self.host = host
@@ -98,10 +107,13 @@ class NetFTMock:
             int(math.ceil(r * c * 1.5 / 32767))
             for r, c in zip(self._range, self._to_counts, strict=True)
         )
+        self.served_calibration = dict(served_calibration or {})
         self._lock = threading.Lock()
         self._faults = dict.fromkeys(FAULTS, 0)
-        self.set_faults(**faults)
         self._stall_until = 0
+        self._rdt_jump = 0
+        self._inject: list[bytes] = []
+        self.set_faults(**faults)
         self._tare = np.zeros(6, dtype=np.int64)
         self._latched = False
         self._stream: dict | None = None  # {"addr", "mode", "left", "rdt"}
@@ -131,6 +143,7 @@ class NetFTMock:
                 "tcp_requests",
                 "http_requests",
                 "can_requests",
+                "injected_records",
             ),
             0,
         )
@@ -155,9 +168,21 @@ class NetFTMock:
                     if v:
                         self._stall_until = time.monotonic_ns() + int(v * 1e6)
                     continue
+                if k == "rdt_jump":
+                    self._rdt_jump += int(v)
+                    continue
                 if k in ("loss", "reorder", "duplicate", "corrupt") and not 0 <= v <= 1:
                     raise ValueError(f"fault {k} = {v}: must be 0..1")
                 self._faults[k] = v
+
+    def inject(self, records) -> None:
+        """Send these (rdt_sequence, ft_sequence, status, counts) records, as one datagram, from
+        the box's RDT socket to the streaming client, next to the real stream (no truth row: the
+        device did not sample them)."""
+        payload = codec.pack_records(records)
+        with self._lock:
+            self._inject.append(payload)
+            self.stats["injected_records"] += len(records)
 
     # --- the device's readings --------------------------------------------------------------
 
@@ -306,6 +331,12 @@ class NetFTMock:
                     self.stats["late_ticks"] += late - 1
             if self._stream is None:
                 next_k = None
+            if self._inject:
+                with self._lock:
+                    injected, self._inject = self._inject, []
+                if self._stream is not None:
+                    for payload in injected:
+                        self._queue(now, self._stream["addr"], payload)
             self._flush_link(now)
 
     def _read_commands(self, sock) -> None:
@@ -358,6 +389,10 @@ class NetFTMock:
             self.stats["stalled_ticks"] += 1
             return
         ft_seq, status, counts, true = self.reading(k)
+        if self._rdt_jump:
+            with self._lock:
+                jump, self._rdt_jump = self._rdt_jump, 0
+            s["rdt"] = (s["rdt"] + jump) & 0xFFFFFFFF
         s["rdt"] = (s["rdt"] + 1) & 0xFFFFFFFF
         rec = (s["rdt"], ft_seq, status, counts)
         if self.truth is not None:
@@ -431,14 +466,19 @@ class NetFTMock:
     # --- calibration answers ---------------------------------------------------------------
 
     def calinfo(self) -> codec.CalInfo:
-        return codec.CalInfo(2, 3, int(self.cpf), int(self.cpt), self.scale_factors)
+        info = codec.CalInfo(2, 3, int(self.cpf), int(self.cpt), self.scale_factors)
+        served = {k: v for k, v in self.served_calibration.items() if k in codec.CalInfo._fields}
+        return info._replace(**served)
 
     def netftapi2_xml(self) -> str:
         mr = ";".join(f"{r:g}" for r in self._range)
+        served = self.served_calibration
+        cpf = served.get("cfgcpf", f"{self.cpf:.0f}")
+        cpt = served.get("cfgcpt", f"{self.cpt:.0f}")
         return (
             '<?xml version="1.0" encoding="utf-8"?>\n<netft>'
             "<setcfgsel>0</setcfgsel>"
-            f"<cfgcpf>{self.cpf:.0f}</cfgcpf><cfgcpt>{self.cpt:.0f}</cfgcpt>"
+            f"<cfgcpf>{cpf}</cfgcpf><cfgcpt>{cpt}</cfgcpt>"
             "<cfgfu>2</cfgfu><cfgtu>3</cfgtu><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu>"
             f"<cfgmr>{mr}</cfgmr>"
             f"<comrdte>1</comrdte><comrdtrate>{self.rate_hz:g}</comrdtrate>"

@@ -27,9 +27,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.config import load
+    from rig.config import check_value, load
 
     cfg = load(args.config)
+    # flags are checked by the rule of the key they replace, before anything connects or binds
+    for flag, key, value in (
+        ("--bus", "bus.endpoint", args.bus),
+        ("--estimates", "bus.estimate_endpoint", args.estimates),
+        ("--host", "display.host", args.host),
+        ("--port", "display.port", args.port),
+        ("--window", "display.window_s", args.window),
+    ):
+        if value is not None:
+            check_value(key, value, flag)
     bus = args.bus or cfg.bus.endpoint
     estimates = None if args.no_estimates else (args.estimates or cfg.bus.estimate_endpoint)
     window = args.window or cfg.display.window_s

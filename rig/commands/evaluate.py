@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from inference.evaluate import evaluate, to_markdown, write_report
 
+    # a file that is not one of our checkpoints raises inference.checkpoint.CheckpointError
+    # (nothing in it runs) before any data is read; rig.cli prints it as one line, exit status 3
     report = evaluate(args.checkpoint, args.data, args.compare, args.plots, args.device,
                       args.cache_dir)  # fmt: skip
     print(to_markdown(report), end="")

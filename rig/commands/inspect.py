@@ -1,6 +1,10 @@
 """`rig inspect FILE`: what an experiment file holds (counts, rates, drops, labels, status, events).
 
-Works on a finished file, a file still being written and a file left by a killed session.
+Works on a finished file, a file still being written and a file left by a killed session (then
+it says so, and that `rig recover FILE` makes it a plain HDF5 file again). A file that is not an
+experiment file, or not whole (missing, a folder, text, another schema, truncated), gets one line
+naming it and what is wrong, on stderr, and exit status 3; a truncated one with its last intact
+volume. Reading never hangs (recorder.reader).
 """
 
 from __future__ import annotations
@@ -26,6 +30,30 @@ def _rate(t_ns: np.ndarray) -> float:
     return (len(t_ns) - 1) / span if span > 0 else 0.0
 
 
+def notes(e) -> list[str]:
+    """What a reader of the file should know beyond its status (how it was left)."""
+    out = []
+    if e.mode == "live":
+        who = f" (process {', '.join(map(str, e.writer_pids))})" if e.writer_pids else ""
+        out.append(f"being written now{who}: the counts grow until it closes")
+    elif e.mode == "writer gone":
+        out.append(
+            "left open for writing by a writer that is gone (killed?): plain h5py, HDFView and "
+            f"MATLAB refuse it until `rig recover {e.path}` clears the flag (shown: what it holds)"
+        )
+    if e.truncation is not None and e.mode == "writer gone":
+        out.append(
+            f"it ends at byte {e.truncation['size']} of {e.truncation['end']}: what its writer "
+            "allocated past that was never written (and is not shown)"
+        )
+    if e.sidecar is not None:
+        out.append(
+            f"its writer hit a write error; the final status is in {e.path.name}.status.json "
+            f"beside it (`rig recover {e.path}` puts it into the file)"
+        )
+    return out
+
+
 def summarize(path: Path) -> dict[str, Any]:
     from recorder import open_experiment
 
@@ -41,6 +69,8 @@ def summarize(path: Path) -> dict[str, Any]:
         out = {
             "file": str(path),
             "status": e.status,
+            "mode": e.mode,
+            "notes": notes(e),
             "session_id": e.session_id,
             "experiment_index": e.experiment_index,
             "created_utc": e.created_utc,
@@ -81,10 +111,15 @@ def _dropped(counters: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.file.exists():
-        print(f"rig inspect: {args.file}: no such file")
-        return 2
-    s = summarize(args.file)
+    import sys
+
+    from recorder import ExperimentFileError
+
+    try:
+        s = summarize(args.file)
+    except ExperimentFileError as e:
+        print(f"rig inspect: {e}", file=sys.stderr)
+        return e.exit_code
     if args.json:
         print(json.dumps(s, indent=2, default=str))
         return 0
@@ -94,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
     c = Console(highlight=False)
     c.print(f"[bold]{s['file']}[/]  session {s['session_id']}  experiment {s['experiment_index']}")
     c.print(f"status: [bold]{s['status']}[/]   created {s['created_utc']}")
+    for note in s["notes"]:
+        c.print(f"note: {note}", markup=False, soft_wrap=True)
     traj = s["trajectory"]
     c.print(f"trajectory: {traj.get('kind', '?')}  {json.dumps(traj.get('plan', {}))[:300]}")
     t = Table(show_header=True)

@@ -41,13 +41,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_port(name: str, port: int) -> None:
+    from rig.cli import UsageError
+
     if not 0 <= port <= 65535:
-        raise SystemExit(f"rig mock: {name} = {port}: must be 0..65535 (0 = ephemeral)")
+        raise UsageError(f"{name} = {port}: must be 0..65535 (0 = ephemeral)")
 
 
 def run(args: argparse.Namespace) -> int:
     from mocks.rig import MockRig
-    from rig.config import load
+    from rig.cli import UsageError
+    from rig.commands.session import writable_file
+    from rig.config import check_value, load
 
     ports = {
         "hexapod": args.hexapod_port,
@@ -59,9 +63,11 @@ def run(args: argparse.Namespace) -> int:
     for name, port in ports.items():
         _check_port(f"--{name.replace('_', '-')}-port", port)
     if bool(args.can_interface) != bool(args.can_channel):
-        print("rig mock: --can-interface and --can-channel go together", file=sys.stderr)
-        return 2
+        raise UsageError("--can-interface and --can-channel go together")
+    check_value("mock.host", args.host, "--host")
     cfg = load(args.config)
+    if args.truth is not None:
+        writable_file(args.truth, "--truth")
     can = (args.can_interface, args.can_channel) if args.can_channel else None
     stop = threading.Event()
 

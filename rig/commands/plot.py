@@ -3,6 +3,9 @@
 Panels: tip force against time with each volume's label on it (invalid labels marked), commanded
 against measured motion along the needle, a B-scan through the middle of the volume at peak
 force (the volume with the largest valid label), and that volume's depth map (index of the maximum along depth).
+
+A file that cannot be plotted (missing, a folder, not an experiment file, truncated) gets one
+line on stderr naming it and what is wrong, and exit status 3.
 """
 
 from __future__ import annotations
@@ -105,10 +108,15 @@ def plot_experiment(path: Path, out: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.file.exists():
-        print(f"rig plot: {args.file}: no such file")
-        return 2
+    import sys
+
+    from recorder import ExperimentFileError
+
     out = args.out or args.file.with_suffix(".png")
-    plot_experiment(args.file, out)
+    try:
+        plot_experiment(args.file, out)
+    except ExperimentFileError as e:  # missing, a folder, not ours, truncated: one line
+        print(f"rig plot: {e}", file=sys.stderr)
+        return e.exit_code
     print(f"plot: {out}")
     return 0

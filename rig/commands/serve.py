@@ -37,17 +37,15 @@ def load_estimator(checkpoint: str, device: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from rig.bus import BusError
     from rig.config import load
     from rig.serve import EstimateService
 
     cfg = load(args.config)
-    if not Path(args.checkpoint).is_file():
-        print(f"rig serve: --checkpoint {args.checkpoint!r}: no such file", file=sys.stderr)
-        return 2
     try:
+        # a missing file, or one that is not one of our checkpoints, raises
+        # inference.checkpoint.CheckpointError (nothing in it runs): rig.cli prints it as one
+        # line, exit status 3
         estimator = load_estimator(args.checkpoint, args.device)
     except EstimatorUnavailable as e:
         print(f"rig serve: {e}", file=sys.stderr)
@@ -63,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
             status_interval_s=interval,
             rcvhwm=cfg.serve.rcvhwm,
             hwm=cfg.bus.hwm,
+            volume_shape=tuple(cfg.oct.shape),  # any other volume is rejected and counted
         )
     except BusError as e:
         print(f"rig serve: {e}", file=sys.stderr)

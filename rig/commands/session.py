@@ -2,12 +2,16 @@
 
 Exit status: 0 when every experiment completed or was stopped by the safety path as designed
 (the stop is the feature working), 1 when a device failed and the session aborted, 2 for a
-configuration refused before any motion, 130 when the operator pressed Ctrl-C.
+configuration refused before any motion, 3 for an output folder (or truth file) that cannot be
+written or a missing --estimate checkpoint, 130 when the operator pressed Ctrl-C. The 2 and 3
+refusals come before anything connects, binds or is written (one line on stderr, see rig/cli.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 from pathlib import Path
 
 
@@ -51,12 +55,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def writable_folder(path: Path, flag: str) -> None:
+    """Refuses (OSError naming the path) a folder that cannot be created or written; creates none."""
+    probe = Path(path)
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, f"not a directory ({flag} {path})", str(probe))
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, f"cannot write here ({flag} {path})", str(probe))
+
+
+def writable_file(path: Path, flag: str) -> None:
+    """Refuses (OSError naming the path) a file that is a folder or whose folder cannot be made."""
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"is a directory ({flag} names a file)", str(p))
+    writable_folder(p.parent, flag)
+
+
 def run(args: argparse.Namespace) -> int:
-    from rig.session import SessionOptions, run_session
+    from rig.cli import UsageError
+    from rig.session import SessionOptions, load_config, run_session
 
     if args.truth is not None and not args.mock:
-        print("rig session: --truth needs --mock (a real rig has no truth file)")
-        return 2
+        raise UsageError("--truth needs --mock (a real rig has no truth file)")
     opts = SessionOptions(
         config_path=args.config,
         mock=args.mock,
@@ -75,4 +98,13 @@ def run(args: argparse.Namespace) -> int:
         estimate_device=args.estimate_device,
         no_sensor=args.no_sensor,
     )
+    # refused here, before anything connects, binds or is written: one line on stderr
+    if args.estimate is not None and not args.estimate.is_file():
+        raise FileNotFoundError(
+            errno.ENOENT, "no such checkpoint file (--estimate)", str(args.estimate)
+        )
+    load_config(opts)
+    writable_folder(args.out, "--out")
+    if args.truth is not None:
+        writable_file(args.truth, "--truth")
     return run_session(opts)

@@ -44,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
         val_every=args.val_every, cache_dir=args.cache_dir, workers=args.workers,
         progress=not args.no_progress,
     )  # fmt: skip
+    # --resume with a state that is not ours raises inference.checkpoint.CheckpointError (nothing
+    # in it runs); rig.cli prints it as one line, exit status 3
     result = train(cfg)
     if result:
         mae = result.get("val_mae")
