@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/rig session --mock --experiments 2 --duration 10 --out $(OUT) --truth $(OUT)/truth-demo.h5 --plot --display
+	$(VENV)/bin/rig session --mock --demo-stop --experiments 2 --duration 10 --out $(OUT) --truth $(OUT)/truth-demo.h5 --plot --display
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -1,15 +1,19 @@
 """Datasets over experiment files: windows of preprocessed OCT frames and their force labels.
 
-An experiment file (schema 1, docs/design.md) holds /oct/volume (N, 32, 32, 430) uint16, /label/force
-(N,) in N and /label/valid (N,). A sample of history p and horizon f ends at frame i and is
-labelled with the force of frame i + f: windows never cross experiments and skip invalid labels.
-Representations: "volume" (downsampled, min-max normalised volumes), "pseudo" (pseudo volumes from
-full-depth depth maps), "depth" (depth maps), and single-frame "volume1", "pseudo1", "depth1"
-(the newest frame of the same windows, as the paper's 3D-S/2D-S models).
+An experiment file (schema 1, docs/design.md) is read through the recorder's reader
+(`recorder.reader.open_experiment`: bounded, SWMR for a live file, refuses a foreign or truncated
+one); the dataset paths come from the recorder's layout table (`recorder.writer.STREAMS`): the
+volume stream's volumes and the label stream's force and valid columns. A sample of history p and
+horizon f ends at frame i and is labelled with the force of frame i + f: windows never cross
+experiments and skip invalid labels. Representations: "volume" (downsampled, min-max normalised
+volumes), "pseudo" (pseudo volumes from full-depth depth maps), "depth" (depth maps), and
+single-frame "volume1", "pseudo1", "depth1" (the newest frame of the same windows, as the paper's
+3D-S/2D-S models).
 
-The preprocessing (from `inference.preprocess`) runs once per experiment and parameter set; its
-result is cached in a sidecar HDF5 file (`exp-000.h5` -> `exp-000.cache-<key>.h5`, or in
-`cache_dir`) whose key hashes the parameters and the source file's identity (name, size, mtime).
+The preprocessing is `inference.preprocess.model_frame`, the very function the streaming
+estimator runs per volume. It runs once per experiment and parameter set; its result is cached in
+a sidecar HDF5 file (`exp-000.h5` -> `exp-000.cache-<key>.h5`, or in `cache_dir`) whose key
+hashes the parameters and the source file's identity (name, size, mtime).
 """
 
 from __future__ import annotations
@@ -26,9 +30,24 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-REPRESENTATIONS = ("volume", "pseudo", "depth", "volume1", "pseudo1", "depth1")
-CACHE_VERSION = 1
+from inference.preprocess import REPRESENTATIONS, base_representation, model_frame, windows  # noqa: F401
+from recorder.writer import STREAMS
+
+# 2: volumes downsampled one at a time (model_frame), bit-identical to the estimator's frames
+CACHE_VERSION = 2
 _CHUNK = 32  # raw volumes read at a time (about 28 MB)
+
+
+def _stream_path(stream: str, leaf: str) -> str:
+    """The dataset path of column `leaf` of `stream` in the recorder's layout table."""
+    for name in STREAMS[stream]:
+        if name.rsplit("/", 1)[-1] == leaf:
+            return name
+    raise KeyError(f"recorder.writer.STREAMS[{stream!r}] has no column {leaf!r}")
+
+
+LABEL_FORCE = _stream_path("label", "force")  # (N,) float32 N, NaN where invalid
+LABEL_VALID = _stream_path("label", "valid")  # (N,) bool
 
 
 @dataclass(frozen=True)
@@ -39,14 +58,6 @@ class Preprocessing:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def base_representation(representation: str) -> str:
-    if representation not in REPRESENTATIONS:
-        raise ValueError(
-            f"representation {representation!r} is not one of {', '.join(REPRESENTATIONS)}"
-        )
-    return representation.removesuffix("1")
 
 
 def representation_for(input_kind: str, pseudo: bool = False) -> str:
@@ -86,17 +97,6 @@ def _open(path: Path):
     return open_experiment(path)
 
 
-def _preprocess(base: str, raw: np.ndarray, prep: Preprocessing) -> np.ndarray:
-    from inference import preprocess as pp
-
-    if base == "volume":
-        return pp.normalize_minmax(pp.downsample_depth(raw, depth=prep.depth)).astype(np.float32)
-    depth = pp.depth_map(raw)
-    if base == "depth":
-        return np.asarray(depth, dtype=np.float32)
-    return np.asarray(pp.pseudo_volume(depth, depth=prep.depth), dtype=np.float32)
-
-
 def cache_path(source: Path, base: str, prep: Preprocessing, cache_dir: Path | None = None) -> Path:
     st = source.stat()
     ident = {"name": source.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
@@ -122,16 +122,16 @@ def load_experiment(
     path = Path(path)
     cpath = cache_path(path, base, prep, cache_dir)
     with _open(path) as f:
-        force = np.asarray(f["label/force"], dtype=np.float32)
-        valid = np.asarray(f["label/valid"], dtype=bool)
-        n = min(len(force), len(valid), f.n_volumes)
+        n = f.n_labels  # the reader cuts the label stream to its columns and to the volumes
+        force = np.asarray(f[LABEL_FORCE][:n], dtype=np.float32)
+        valid = np.asarray(f[LABEL_VALID][:n], dtype=bool)
         if cpath.exists():
             with h5py.File(cpath, "r") as c:
                 frames = c["frames"][()]
             if len(frames) >= n:
                 return Experiment(experiment_name(path), path, frames[:n], force[:n], valid[:n])
         vol = f.volumes
-        parts = [_preprocess(base, vol[i : i + _CHUNK], prep) for i in range(0, n, _CHUNK)]
+        parts = [model_frame(vol[i : i + _CHUNK], base, prep.depth) for i in range(0, n, _CHUNK)]
     frames = np.concatenate(parts) if parts else np.zeros((0,), np.float32)
     cpath.parent.mkdir(parents=True, exist_ok=True)
     tmp = cpath.with_name(f"{cpath.name}.{os.getpid()}.tmp")
@@ -147,8 +147,6 @@ def load_experiment(
 def window_ends(valid: np.ndarray, p: int, f: int) -> np.ndarray:
     """Newest-frame indices i of the windows [i-p+1, i] inside one experiment whose label i+f is
     valid (`inference.preprocess.windows`, filtered by the labels)."""
-    from inference.preprocess import windows
-
     w = windows(len(valid), p, f)
     return w.inputs[valid[w.targets], -1] if len(w.targets) else w.targets
 

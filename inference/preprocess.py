@@ -12,6 +12,10 @@
 - depth_map: index of the maximum along depth at full depth resolution (maximum-intensity
   projection), scaled as index / (n_depth - 1), so 0 is the first sample and 1 the last.
 - pseudo_volume: one voxel = 1 per A-scan, at depth round(d * (depth - 1)) of the depth map d.
+- model_frame: THE map from raw uint16 volumes to a model's frames, one representation at a
+  time ("volume", "pseudo", "depth" and their single-frame forms "volume1", ...), used both by the
+  training datasets (inference.data) and by the streaming estimator (inference.runtime), so the
+  two cannot drift apart.
 - windows: sequence windows (history p, horizon f) that never cross an experiment.
 """
 
@@ -129,6 +133,72 @@ def pseudo_volume(dmap: np.ndarray, depth: int = 32) -> np.ndarray:
     k = np.rint(d * (depth - 1)).astype(np.intp)
     out = np.zeros(d.shape + (depth,), dtype=np.float32)
     np.put_along_axis(out, k[..., None], 1.0, axis=-1)
+    return out
+
+
+REPRESENTATIONS = ("volume", "pseudo", "depth", "volume1", "pseudo1", "depth1")
+
+
+def base_representation(representation: str) -> str:
+    """ "volume1" -> "volume" and so on; ValueError for a name that is not a representation."""
+    if representation not in REPRESENTATIONS:
+        raise ValueError(
+            f"representation {representation!r} is not one of {', '.join(REPRESENTATIONS)}"
+        )
+    return representation.removesuffix("1")
+
+
+def _volume_frames(raw: np.ndarray, depth: int) -> np.ndarray:
+    """Downsampled, min-max normalised volumes; one volume at a time, so a frame is the same bits
+    whether it came alone (the estimator) or inside a batch (the dataset's chunks)."""
+    if raw.ndim == 3:
+        return normalize_minmax(downsample_depth(raw, depth=depth))
+    out = np.empty((*raw.shape[:-1], depth), dtype=np.float32)
+    flat, dst = raw.reshape(-1, *raw.shape[-3:]), out.reshape(-1, *out.shape[-3:])
+    for k in range(len(flat)):
+        dst[k] = normalize_minmax(downsample_depth(flat[k], depth=depth))
+    return out
+
+
+def model_frame(raw, representation: str, depth: int = 32, device=None):
+    """Raw OCT volumes (..., H, W, n_depth) (one volume or a batch; uint16 as recorded) -> the
+    model frames of `representation` (float32):
+
+    - "volume", "volume1": 430 -> `depth` cubic downsampling, then per-volume min-max, (..., H, W,
+      depth);
+    - "depth", "depth1": the full-depth depth map, (..., H, W), in [0, 1];
+    - "pseudo", "pseudo1": the pseudo volume of that depth map, (..., H, W, depth).
+
+    The single-frame forms map a volume as their base does (a model takes the newest frame).
+    Numpy in, numpy out, bit for bit the same for a volume alone or in a batch. With a torch
+    `device` other than the CPU, volumes are downsampled there (torch form of the same operator,
+    the cubic overshoot clipped to the raw integer range as on the CPU) and a tensor on `device`
+    comes back; depth maps and pseudo volumes are computed in numpy and moved there.
+    """
+    base = base_representation(representation)
+    on_device = device is not None and getattr(device, "type", str(device)) != "cpu"
+    if base == "volume" and on_device:
+        import torch
+
+        src = np.asarray(raw)
+        x = torch.from_numpy(np.ascontiguousarray(src, dtype=np.float32)).to(device)
+        y = downsample_depth_torch(x, depth=depth)
+        if np.issubdtype(src.dtype, np.integer):
+            info = np.iinfo(src.dtype)
+            y = y.clamp_(info.min, info.max)
+        return normalize_minmax(y)
+    raw = np.asarray(raw)
+    if base == "volume":
+        out = _volume_frames(raw, depth)
+    else:
+        out = depth_map(raw)
+        if base == "pseudo":
+            out = pseudo_volume(out, depth=depth)
+    out = np.ascontiguousarray(out, dtype=np.float32)
+    if on_device:
+        import torch
+
+        return torch.from_numpy(out).to(device)
     return out
 
 

@@ -2,20 +2,18 @@
 
 Why it is faster than the plain forward of the window per volume, while computing the same:
 
-- Preprocessing runs once per frame, as the fixed operator of `inference.preprocess` (one matrix
-  product along depth, then min-max), and the window keeps preprocessed frames.
+- Preprocessing runs once per frame, as `inference.preprocess.model_frame` (the function the
+  training datasets run: one matrix product along depth, then min-max), and the window keeps
+  preprocessed frames.
 - Per-frame work is cached across the overlapping windows wherever it is exactly per-frame:
   ResNet4D's stem (every temporal tap's 3D convolution of a frame is computed once, at the first
   estimate after the frame arrives; the window's stem output is the shift-add of the cached
-  taps), and for models with a
+  taps: the model's `tap_stem`, `stem.fold` / `stem.combine` and `trunk`), and for models with a
   per-frame first part (`frame_stem`: facResNet4D's spatial stem, ResNet3D-GRU's stem, the
-  convGRU's input convolutions) that part's output per frame. Other models run the plain forward of
-  the window.
-- An inference copy of the model has every batch norm (eval mode: a per-channel affine map from
-  its running statistics) folded into the convolution or linear layer before it, Conv4d taps
-  concatenated once, the first recurrent step specialised for its zero state (a convolution of
-  zeros is its bias), optionally bf16 multiply-adds (CPUs with AMX, CUDA; fp32 between layers)
-  and channels-last 3D layouts.
+  convGRU's input convolutions) that part's output per frame (`encode_frames` /
+  `forward_encoded`). Other models run the plain forward of the window.
+- An inference copy of the model (`inference.fusion.inference_copy`: batch norms folded, Conv4d
+  taps concatenated, optionally bf16 multiply-adds and channels-last layouts) runs the rest.
 
 The original model is kept untouched: `reference()` is its plain fp32 forward on the current
 window. `reuse=False, fuse=False, bf16=False` gives the naive estimator (eager fp32 forward of
@@ -24,9 +22,7 @@ the whole window per estimate) that `rig bench serve` compares against.
 
 from __future__ import annotations
 
-import copy
 import time
-import types
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +30,10 @@ import torch
 from torch import nn
 
 from inference import preprocess as pp
-from inference.models.blocks import Conv4dBN, SlimConvBN
-from inference.models.recurrent import RecurrentLayer
+from inference.fusion import inference_copy
+
+__all__ = ["MODES", "StreamingEstimator", "amx_available", "flops_per_estimate",
+           "inference_copy", "resolve_bf16"]  # fmt: skip
 
 
 def amx_available() -> bool:
@@ -61,282 +59,6 @@ def resolve_bf16(bf16: bool | str, device: torch.device) -> bool:
     if isinstance(bf16, str):
         raise ValueError(f"bf16 = {bf16!r}: must be True, False or 'auto'")
     return bool(bf16)
-
-
-# ---------------------------------------------------------------- inference copy of a model
-
-
-def _bn_affine(bn: nn.modules.batchnorm._BatchNorm) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eval-mode batch norm as y = scale * x + shift (per channel)."""
-    if bn.running_mean is None or bn.running_var is None:
-        raise ValueError(f"{bn}: batch norm without running statistics cannot be folded")
-    scale = torch.rsqrt(bn.running_var.double() + bn.eps)
-    if bn.weight is not None:
-        scale = scale * bn.weight.double()
-    shift = -bn.running_mean.double() * scale
-    if bn.bias is not None:
-        shift = shift + bn.bias.double()
-    return scale, shift
-
-
-def _to_channels_last(x: torch.Tensor) -> torch.Tensor:
-    if x.dim() == 5:
-        return x.contiguous(memory_format=torch.channels_last_3d)
-    if x.dim() == 4:
-        return x.contiguous(memory_format=torch.channels_last)
-    return x
-
-
-class LowpConv(nn.Module):
-    """A convolution whose multiply-adds run in `dtype` (bf16: AMX on CPU, tensor cores on CUDA)
-    with fp32 in and out: the bias is added in fp32 after the product (a bf16 bias would round
-    it), and everything between convolutions (shift-adds, pools, gates) stays fp32, as autocast
-    does, but with the weights cast once instead of at every call."""
-
-    def __init__(
-        self,
-        conv: nn.Module,
-        weight: torch.Tensor,
-        bias: torch.Tensor | None,
-        dtype: torch.dtype = torch.float32,
-        channels_last: bool = False,
-    ) -> None:
-        super().__init__()
-        self.dims = weight.dim() - 2
-        self.stride, self.padding = conv.stride, conv.padding
-        self.dilation, self.groups = conv.dilation, conv.groups
-        w = weight.detach().to(dtype)
-        self.channels_last = channels_last and self.dims in (2, 3)
-        if self.channels_last:
-            w = _to_channels_last(w)
-        self.register_buffer("weight", w)
-        self.register_buffer("bias", None if bias is None else bias.detach().float())
-        self.dtype = dtype
-        self._fn = torch.nn.functional.conv3d if self.dims == 3 else torch.nn.functional.conv2d
-
-    def forward(self, x: torch.Tensor, with_bias: bool = True, raw: bool = False) -> torch.Tensor:
-        """fp32 out, unless `raw` (no bias, the product in `dtype`: its consumer converts)."""
-        x = x.to(self.dtype)
-        if self.channels_last:
-            x = _to_channels_last(x)
-        if self.dtype == torch.float32:
-            b = self.bias if with_bias and not raw else None
-            return self._fn(
-                x, self.weight, b, self.stride, self.padding, self.dilation, self.groups
-            )
-        y = self._fn(x, self.weight, None, self.stride, self.padding, self.dilation, self.groups)
-        if raw:
-            return y
-        y = y.float()
-        if with_bias and self.bias is not None:
-            y = y + self.bias.view((1, -1) + (1,) * self.dims)
-        return y
-
-    def bias_map(self) -> torch.Tensor:
-        """What the convolution of an all-zero input gives: its bias everywhere (broadcastable)."""
-        return self.bias.view((1, -1) + (1,) * self.dims)
-
-
-def _folded(conv: nn.Module, bn: nn.Module | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """conv's weight and bias with the eval BN after it folded in (no BN: as they are)."""
-    if bn is None:
-        return conv.weight.detach(), None if conv.bias is None else conv.bias.detach()
-    scale, shift = _bn_affine(bn)
-    view = (-1,) + (1,) * (conv.weight.dim() - 1)
-    weight = (conv.weight.double() * scale.view(view)).float()
-    bias = shift if conv.bias is None else conv.bias.double() * scale + shift
-    return weight, bias.float()
-
-
-class FusedConvBN(nn.Module):
-    """conv (no bias) -> eval BN -> optional ReLU as one biased conv (SlimConvBN, Conv3d/2d)."""
-
-    def __init__(self, m: SlimConvBN, dtype: torch.dtype, channels_last: bool) -> None:
-        super().__init__()
-        self.relu = len(m) > 2
-        self.conv = LowpConv(m[0], *_folded(m[0], m[1]), dtype, channels_last)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.conv(x)
-        return torch.relu_(y) if self.relu else y
-
-
-class FusedConv4dBN(nn.Module):
-    """Conv4d (per-tap biases) -> eval BN -> optional ReLU: the BN scale is in every tap's kernel
-    and bias; the BN shift and the biases of the taps that exist for an output frame are added
-    once per output frame (border frames sum fewer taps). `fold` / `combine` split it like
-    Conv4d's; `fold` gives the bare product (no bias, in the conv's dtype: cached in bf16) and
-    `combine` accumulates in fp32."""
-
-    def __init__(
-        self,
-        m: Conv4dBN,
-        dtype: torch.dtype,
-        channels_last: bool,
-        out_channels_last: bool | None = None,
-    ) -> None:
-        super().__init__()
-        conv, bn = m[0], m[1]
-        self.out_channels_last = channels_last if out_channels_last is None else out_channels_last
-        self.relu = len(m) > 2
-        scale, shift = _bn_affine(bn)
-        self.kt, self.cout = len(conv.taps), conv.cout
-        self.stride_t = conv.stride[0]
-        w = torch.cat([t.weight.double() * scale.view(-1, 1, 1, 1, 1) for t in conv.taps])
-        b = torch.stack([t.bias.double() * scale for t in conv.taps])  # (kt, cout)
-        self.conv = LowpConv(conv.taps[0], w.float(), None, dtype, channels_last)
-        self.register_buffer("tap_bias", b.float())
-        self.register_buffer("shift", shift.float())
-        self._const: dict[int, torch.Tensor] = {}
-
-    def fold(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, T, C, D, H, W) -> (B, T, kt, cout, D', H', W'): every tap on every frame."""
-        b, t = x.shape[:2]
-        y = self.conv(x.flatten(0, 1), raw=True)
-        return y.view(b, t, self.kt, self.cout, *y.shape[2:])
-
-    def _constants(self, t: int) -> torch.Tensor:
-        """(t, cout, 1, 1, 1): BN shift plus the biases of the taps that exist for each frame."""
-        c = self._const.get(t)
-        if c is None:
-            p = self.kt // 2
-            rows = []
-            for o in range(t):
-                taps = [i for i in range(self.kt) if 0 <= o + i - p < t]
-                rows.append(self.shift + self.tap_bias[taps].sum(0) if taps else self.shift)
-            c = self._const[t] = torch.stack(rows).view(t, -1, 1, 1, 1)
-        return c
-
-    def combine(self, y: torch.Tensor) -> torch.Tensor:
-        """Shift-add of the taps (zero frames outside the window) plus constants, ReLU; fp32.
-        Output frame o sums tap i of input frame o + i - kt//2 over the frames that exist."""
-        kt, t = y.shape[2], y.shape[1]
-        p = kt // 2
-        if self.out_channels_last:
-            # channels innermost, like the conv's output and the next conv's input: the adds run
-            # over contiguous channel runs, pools take their channels-last kernels, no reorders
-            b, sp = y.shape[0], y.shape[4:]
-            out = torch.empty((b, t, *sp, self.cout), dtype=torch.float32, device=y.device)
-            out = out.permute(0, 1, 5, 2, 3, 4)
-            out.copy_(y[:, :, p])
-            out += self._constants(t)
-        else:
-            out = y[:, :, p].float() + self._constants(t)
-        for i in range(kt):
-            s = i - p  # input frame = output frame + s
-            if i == p or abs(s) >= t:
-                continue
-            if s > 0:
-                out[:, : t - s] += y[:, s:, i]
-            else:
-                out[:, -s:] += y[:, : t + s, i]
-        if self.stride_t > 1:
-            out = out[:, :: self.stride_t]
-        return torch.relu_(out) if self.relu else out
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.combine(self.fold(x))
-
-
-def _fuse_recurrent(
-    layer: RecurrentLayer,
-    dtype: torch.dtype,
-    channels_last: bool,
-    x_dtype: torch.dtype,
-    x_channels_last: bool,
-) -> None:
-    """Fold the input BN into the input projection, low-precision convs, zero-state first step."""
-    if layer.dims:  # convolutional cell; the fully connected ones stay fp32 nn.Linear (tiny)
-        layer.x_proj = LowpConv(layer.x_proj, *_folded(layer.x_proj, layer.x_bn), x_dtype,
-                                x_channels_last)  # fmt: skip
-        layer.h_gates = LowpConv(layer.h_gates, *_folded(layer.h_gates, None), dtype,
-                                 channels_last)  # fmt: skip
-        if layer.kind == "gru":
-            layer.h_cand = LowpConv(layer.h_cand, *_folded(layer.h_cand, None), dtype,
-                                    channels_last)  # fmt: skip
-    else:
-        w, b = _folded(layer.x_proj, layer.x_bn)
-        fused = nn.Linear(w.shape[1], w.shape[0]).to(w.device)
-        fused.weight.data.copy_(w)
-        fused.bias.data.copy_(b)
-        layer.x_proj = fused.requires_grad_(False)
-    layer.x_bn = nn.Identity()
-    layer.recur = types.MethodType(_recur_zero_start, layer)
-
-
-def _bias_map(m: nn.Module, like: torch.Tensor) -> torch.Tensor:
-    """What `m` gives for an all-zero input: its bias at every position."""
-    if isinstance(m, LowpConv):
-        return m.bias_map()
-    return m.bias.view((1, -1) + (1,) * (like.dim() - 2))
-
-
-def _recur_zero_start(self: RecurrentLayer, xp: torch.Tensor) -> torch.Tensor:
-    """RecurrentLayer.recur with the first step specialised: the state is zero there, so the
-    state convolutions give their biases and u*h, c*f vanish (the same numbers, without the two
-    largest convolutions of that step)."""
-    f = self.hidden
-    out = []
-    h = c = None
-    for t in range(xp.shape[1]):
-        x = xp[:, t]
-        if self.kind == "gru":
-            if h is None:
-                ru = torch.sigmoid(x[:, : 2 * f] + _bias_map(self.h_gates, x))
-                u = ru[:, f:]
-                cand = torch.tanh(x[:, 2 * f :] + _bias_map(self.h_cand, x))
-                h = (1 - u) * cand
-            else:
-                ru = torch.sigmoid(x[:, : 2 * f] + self.h_gates(h))
-                r, u = ru[:, :f], ru[:, f:]
-                cand = torch.tanh(x[:, 2 * f :] + self.h_cand(r * h))
-                h = u * h + (1 - u) * cand
-        else:
-            z = x + (_bias_map(self.h_gates, x) if h is None else self.h_gates(h))
-            j, i, fg, o = z.split(f, dim=1)
-            ij = torch.sigmoid(i) * torch.tanh(j)
-            c = ij if c is None else c * torch.sigmoid(fg + 1.0) + ij
-            h = torch.sigmoid(o) * torch.tanh(c)
-        out.append(h)
-    return torch.stack(out, dim=1)
-
-
-def inference_copy(
-    model: nn.Module,
-    dtype: torch.dtype = torch.float32,
-    channels_last: bool = False,
-    first_fp32: bool = True,
-) -> nn.Module:
-    """An eval-only copy of `model`: every BN folded into the layer before it, convolutions
-    multiplying in `dtype` (see LowpConv). With `first_fp32` the first layer (one input channel:
-    oneDNN's bf16 and channels-last kernels are slower there than plain fp32, measured; it runs
-    once per frame) stays fp32 in the default layout. Raises if a batch norm is left unfolded (a
-    model this code does not know)."""
-    fused = copy.deepcopy(model).eval()
-    for p in fused.parameters():
-        p.requires_grad_(False)
-    first = [first_fp32]
-
-    def kind() -> tuple[torch.dtype, bool]:
-        if first[0]:
-            first[0] = False
-            return torch.float32, False
-        return dtype, channels_last
-
-    for parent in list(fused.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, Conv4dBN):
-                setattr(parent, name, FusedConv4dBN(child, *kind()))
-            elif isinstance(child, SlimConvBN):
-                setattr(parent, name, FusedConvBN(child, *kind()))
-            elif isinstance(child, RecurrentLayer):
-                _fuse_recurrent(child, dtype, channels_last, *kind())
-            elif isinstance(child, nn.Conv2d | nn.Conv3d):  # a conv without BN after it
-                setattr(parent, name, LowpConv(child, *_folded(child, None), *kind()))
-    bad = [n for n, m in fused.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    if bad:
-        raise ValueError(f"inference_copy: batch norms left unfolded: {', '.join(bad)}")
-    return fused
 
 
 # ---------------------------------------------------------------- window storage
@@ -434,13 +156,7 @@ class StreamingEstimator:
         if self.horizon < 0:
             raise ValueError(f"horizon = {self.horizon}: must be >= 0")
         self.representation = representation or kind
-        base = self.representation.removesuffix("1")
-        if base not in ("volume", "pseudo", "depth"):
-            raise ValueError(
-                f"representation {self.representation!r}: must be volume, pseudo or depth "
-                f"(or their single-frame forms with a trailing 1)"
-            )
-        self.base = base
+        self.base = pp.base_representation(self.representation)  # ValueError for unknown ones
         self.depth = int(depth)
         self.bf16 = resolve_bf16(bf16, self.device)
         self.dtype = torch.bfloat16 if self.bf16 else torch.float32
@@ -508,15 +224,9 @@ class StreamingEstimator:
             return "single"
         if not reuse:
             return "window"
-        net = self.net
-        stem = getattr(net, "stem", None)
-        if (
-            not getattr(net, "frame_stem", False)
-            and isinstance(stem, FusedConv4dBN | Conv4dBN)
-            and hasattr(net, "_trunk")
-        ):
+        if getattr(self.net, "tap_stem", False):
             return "stem-taps"
-        if getattr(net, "frame_stem", False):
+        if getattr(self.net, "frame_stem", False):
             return "frames"
         return "window"
 
@@ -527,17 +237,10 @@ class StreamingEstimator:
             return net.forward_encoded
         if self.mode != "stem-taps":
             return net
-        if self.fuse:
-            stem = net.stem
+        stem, trunk = net.stem, net.trunk  # fused or the model's own Conv4dBN: the same faces
 
-            def rest(codes: torch.Tensor) -> torch.Tensor:
-                return net._trunk(stem.combine(codes))
-
-        else:  # the model's own Conv4dBN: Conv4d, then BatchNorm4d
-            conv, after = net.stem[0], net.stem[1:]
-
-            def rest(codes: torch.Tensor) -> torch.Tensor:
-                return net._trunk(after(conv.combine(codes)))
+        def rest(codes: torch.Tensor) -> torch.Tensor:
+            return trunk(stem.combine(codes))
 
         return rest
 
@@ -554,21 +257,11 @@ class StreamingEstimator:
         return self._frames.full()
 
     def preprocess(self, data: np.ndarray) -> torch.Tensor:
-        """One raw volume (H, W, n_depth) -> the model's frame (float32, on the device)."""
-        if self.base == "volume":
-            if self.device.type == "cpu":  # the datasets' own numpy operator, bit for bit
-                v = pp.normalize_minmax(pp.downsample_depth(np.asarray(data), depth=self.depth))
-                return torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
-            x = torch.from_numpy(np.asarray(data, dtype=np.float32)).to(self.device)
-            y = pp.downsample_depth(x, depth=self.depth)
-            if np.issubdtype(np.asarray(data).dtype, np.integer):  # as the numpy operator does:
-                info = np.iinfo(np.asarray(data).dtype)  # cubic overshoot clipped to the range
-                y = y.clamp_(info.min, info.max)
-            return pp.normalize_minmax(y)
-        dmap = pp.depth_map(np.asarray(data))
-        if self.base == "pseudo":
-            dmap = pp.pseudo_volume(dmap, depth=self.depth)
-        return torch.from_numpy(np.ascontiguousarray(dmap, dtype=np.float32)).to(self.device)
+        """One raw volume (H, W, n_depth) -> the model's frame (float32, on the device): the
+        training datasets' `inference.preprocess.model_frame` (bit for bit on the CPU)."""
+        if self.device.type == "cpu":
+            return torch.from_numpy(pp.model_frame(data, self.base, self.depth))
+        return pp.model_frame(data, self.base, self.depth, device=self.device)
 
     @torch.inference_mode()
     def push(self, data: np.ndarray, frame_index: int = -1, t_ns: int = 0) -> None:
@@ -612,8 +305,7 @@ class StreamingEstimator:
         x = frames[None]
         with self._precision():
             if self.mode == "stem-taps":
-                fold = self.net.stem.fold if self.fuse else self.net.stem[0].fold
-                return fold(x.unsqueeze(2))[0]
+                return self.net.stem.fold(x.unsqueeze(2))[0]
             return self.net.encode_frames(x)[0]
 
     def _precision(self):

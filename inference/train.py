@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import hashlib
 import math
 import os
 from collections.abc import Callable
@@ -33,7 +34,7 @@ from inference.checkpoint import FORMAT, STATE_FORMAT, CheckpointError, load_mod
 from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
 
 __all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TrainConfig", "build_checkpoint",
-           "load_model", "predict", "state_path", "train"]  # fmt: skip
+           "load_model", "param_digest", "predict", "state_path", "train"]  # fmt: skip
 
 
 class EMA:
@@ -119,9 +120,30 @@ def predict(model: nn.Module, dataset, device="cpu", batch: int = 32) -> tuple[n
     return torch.cat(ys).numpy(), torch.cat(ps).numpy()
 
 
+def param_digest(model: nn.Module) -> str:
+    """A digest of the model's parameters (names, shapes, dtypes and bytes; buffers left out:
+    batch-norm statistics are per process in distributed training)."""
+    h = hashlib.sha256()
+    for name, p in model.named_parameters():
+        t = p.detach().cpu().contiguous()
+        h.update(f"{name} {tuple(t.shape)} {t.dtype}\n".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def _set_seed(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
+
+
+def _mean_over_ranks(values: list[float], distributed: bool, device) -> float:
+    """The mean of `values` pooled over every process (NaN when there are none)."""
+    acc = torch.tensor([float(np.sum(values)), float(len(values))], dtype=torch.float64)
+    if distributed:
+        acc = acc.to(device)
+        dist.all_reduce(acc)
+    total, n = acc.tolist()
+    return total / n if n else float("nan")
 
 
 def build_checkpoint(cfg: TrainConfig, model_state, rep, prep, train_names, val_names, metrics):
@@ -197,10 +219,10 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
     train_names, val_names = train_set.names, val_set.names if val_set else []
     last_val: dict = {}
 
-    def validate(epoch: int) -> dict:
+    def validate(epoch: int, extra: dict) -> dict:
         nonlocal best
         ema.copy_to(eval_model)
-        metrics = {"epoch": epoch, "step": step, "ema_updates": ema.updates}
+        metrics = {"epoch": epoch, "step": step, "ema_updates": ema.updates, **extra}
         if val_set is not None and len(val_set):
             y, yhat = predict(eval_model, val_set, device)
             metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
@@ -239,6 +261,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
     with bar:
         task = bar.add_task(cfg.model, total=total, completed=step, info="")
         while step < total:
+            epoch_losses: list[float] = []
             done_in_epoch = step - epoch * steps_per_epoch
             if distributed:
                 sampler.set_epoch(epoch)
@@ -261,16 +284,26 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
                 ema.update(model)
                 step += 1
                 losses.append(loss.item())
+                epoch_losses.append(losses[-1])
                 info = f"loss {np.mean(losses[-20:]):.4g}"
                 if "val_mae" in last_val:
                     info += f"  val MAE {last_val['val_mae'] * 1e3:.1f} mN"
                 bar.update(task, completed=step, info=info)
             finished_epoch = step >= (epoch + 1) * steps_per_epoch
             epoch += finished_epoch
+            # the epoch's mean training loss over every process's steps
+            extra = {"train_loss": _mean_over_ranks(epoch_losses, distributed, device)}
+            if distributed and step >= total:
+                # DDP keeps the parameters identical on every process: check it, and record it
+                digests: list = [None] * world
+                dist.all_gather_object(digests, param_digest(model))
+                extra["rank_param_digests"] = digests
+                if len(set(digests)) != 1:
+                    raise RuntimeError(f"distributed training: the processes' weights differ "
+                                       f"({', '.join(digests)})")  # fmt: skip
             if rank == 0:
                 if (finished_epoch and epoch % cfg.val_every == 0) or step >= total:
-                    last_val = validate(epoch)
-                    last_val["train_loss"] = float(np.mean(losses[-steps_per_epoch:]))
+                    last_val = validate(epoch, extra)
                 save_state(epoch)
             if distributed:
                 dist.barrier()

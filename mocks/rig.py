@@ -6,18 +6,28 @@ surface, each on its own device clock (offset, drift, transport jitter from [moc
 session through it exercises the stack's synchronisation. A TruthWriter records what really
 happened. `rig mock`, `rig session --mock` and the `mock_rig` pytest fixture all use this.
 
-    MockRig(config, truth_path=None, host="127.0.0.1", ports=None, serial=True, can=None)
-        .start() -> endpoints (the ready-line dict);  .config() -> a Config pointing at them
+The configuration reaches it as plain values: a mapping of the sections it reads (SECTIONS:
+`[mock]`, `[tool]`, `[ftsensor]`, `[oct]`), each a mapping of key to value, as rig.config
+declares and validates them. mocks/ imports only the drivers' codecs and itself, never rig: the
+caller (rig/commands/mock.py, rig/testing.py) loads and validates the configuration.
+
+    MockRig(sections, truth_path=None, host="127.0.0.1", ports=None, serial=True, can=None)
+        .start() -> endpoints (the ready-line dict);  .overrides() -> config_overrides of them
         .close();  .world .hexapod .netft .oct .truth (for fault injection in tests)
     config_overrides(endpoints) -> {section: {key: value}} for Config.replace / rig.config.load
-    start_mock_rig(tmp_dir, overrides=None, serial=False, truth=True, seed=None) -> MockRig
+    rig.testing.MockRig adds the Config (.cfg, .config()); rig.testing.start_mock_rig and the
+    `mock_rig` fixture live there too.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+# the configuration sections the mock rig reads
+SECTIONS = ("mock", "tool", "ftsensor", "oct")
 
 # the ports `rig mock` serves on when none are given (a real rig's factory ports where there are)
 DEFAULT_PORTS = {
@@ -61,7 +71,7 @@ class MockRig:
 
     def __init__(
         self,
-        config: Any = None,
+        sections: Mapping[str, Mapping[str, Any]],
         truth_path: str | Path | None = None,
         host: str = "127.0.0.1",
         ports: Mapping[str, int] | None = None,
@@ -69,11 +79,13 @@ class MockRig:
         can: tuple[str, str] | None = None,
         seed: int | None = None,
     ):
-        if config is None:
-            from rig.config import load
-
-            config = load()
-        self.cfg = config
+        missing = [name for name in SECTIONS if name not in sections]
+        if missing:
+            raise ValueError(f"MockRig sections: {missing} missing (it reads {list(SECTIONS)})")
+        # plain values, copied: nothing of the caller's configuration objects reaches the mocks
+        self.sections: dict[str, dict[str, Any]] = {
+            name: {k: copy.deepcopy(v) for k, v in sections[name].items()} for name in SECTIONS
+        }
         self.truth_path = Path(truth_path) if truth_path is not None else None
         self.host = host
         self.ports = {**EPHEMERAL, **(ports or {})}
@@ -82,7 +94,7 @@ class MockRig:
             raise ValueError(f"MockRig ports {sorted(unknown)}: known are {sorted(DEFAULT_PORTS)}")
         self.serial = serial
         self.can = can
-        self.seed = int(config["mock"]["seed"] if seed is None else seed)
+        self.seed = int(self.sections["mock"]["seed"] if seed is None else seed)
         self.truth: Any = None
         self.hexapod: Any = None
         self.world: Any = None
@@ -93,7 +105,7 @@ class MockRig:
     def _clock(self, i: int):
         from mocks.clock import DeviceClock
 
-        m = self.cfg["mock"]
+        m = self.sections["mock"]
         return DeviceClock(
             offset_ns=int(m["clock_offset_ns"][i]),
             drift_ppm=float(m["clock_drift_ppm"][i]),
@@ -108,7 +120,7 @@ class MockRig:
         from mocks.truth import TruthWriter
         from mocks.world import World
 
-        cfg, m = self.cfg, self.cfg["mock"]
+        cfg, m = self.sections, self.sections["mock"]
         try:
             if self.truth_path is not None:
                 self.truth_path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,11 +184,11 @@ class MockRig:
             self.endpoints["truth"] = str(self.truth_path)
         return self.endpoints
 
-    def config(self):
-        """The rig config with every device pointed at this mock rig's real endpoints."""
+    def overrides(self) -> dict:
+        """Config overrides pointing every device at this mock rig's real endpoints."""
         if self.endpoints is None:
-            raise RuntimeError("MockRig.config(): start() the mock rig first")
-        return self.cfg.replace(**config_overrides(self.endpoints))
+            raise RuntimeError("MockRig.overrides(): start() the mock rig first")
+        return config_overrides(self.endpoints)
 
     def close(self) -> None:
         for name in ("oct", "netft", "world", "hexapod", "truth"):
@@ -193,15 +205,3 @@ class MockRig:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def start_mock_rig(tmp_dir, overrides=None, serial=False, truth=True, seed=None) -> MockRig:
-    """A started MockRig (default config merged with overrides) with its truth file in tmp_dir;
-    the caller closes it. The `mock_rig` pytest fixture is this with a teardown."""
-    from rig.config import load
-
-    cfg = load(overrides=overrides)
-    path = (Path(tmp_dir) / "truth.h5") if truth else None
-    rig = MockRig(cfg, path, host="127.0.0.1", serial=serial, seed=seed)
-    rig.start()
-    return rig

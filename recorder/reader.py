@@ -41,7 +41,7 @@ import h5py
 import numpy as np
 
 from recorder import h5file
-from recorder.writer import LAYOUT, SCHEMA, STREAMS
+from recorder.layout import ADDED_IN_MINOR, LAYOUT, SCHEMA, STREAMS
 
 try:  # registers the Blosc filters, for files written with compression "blosc-*"
     import hdf5plugin  # noqa: F401
@@ -147,7 +147,7 @@ def _check_schema(f: h5py.File, path: Path) -> None:
         for name in names:
             obj = f.get(name)
             if obj is None:
-                if stream in OPTIONAL:
+                if stream in OPTIONAL or name in ADDED_IN_MINOR:
                     continue
                 raise ExperimentFileError(
                     path, f"wrong schema: no dataset /{name} (schema {SCHEMA} has it)", "schema"
@@ -260,7 +260,9 @@ class Experiment:
         self._len = {}
         for stream, names in STREAMS.items():
             # a stream missing from the file (older writers had no /estimate) reads as empty
-            self._len[stream] = min(self._rows(n) for n in names)
+            # (and a dataset added in a later minor version is left out of the count)
+            held = [n for n in names if n in self._f or n not in ADDED_IN_MINOR]
+            self._len[stream] = min((self._rows(n) for n in held), default=0)
         self._len["label"] = min(self._len["label"], self._len["volume"])
         self._cache: dict[str, np.ndarray] = {}
 
@@ -348,10 +350,18 @@ class Experiment:
             n = self._len[self._stream_of(name)]
             if name in self._f:
                 self._cache[name] = self._read(name, slice(0, n))
+            elif name in ADDED_IN_MINOR:  # a schema 1.0 file: derived from what it holds
+                self._cache[name] = self._derived(name)
             else:
                 row = LAYOUT[name][1] or ()
                 self._cache[name] = np.zeros((0, *row), dtype=LAYOUT[name][0])
         return self._cache[name]
+
+    def _derived(self, name: str) -> np.ndarray:
+        if name == "force/tip_magnitude":
+            return np.linalg.norm(self["force/tip"], axis=1)
+        t0 = int(self.attrs.get("created_monotonic_ns", 0))
+        return (self["force/t_ns"] - t0) / 1e9
 
     @property
     def n_volumes(self) -> int:

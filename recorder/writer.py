@@ -39,7 +39,6 @@ import datetime as _dt
 import errno as _errno
 import json
 import os
-import re
 import subprocess
 import sys
 import time
@@ -49,157 +48,40 @@ from typing import Any
 import h5py
 import numpy as np
 
-SCHEMA = 1
-EVENT_DTYPE = np.dtype([("t_ns", "<i8"), ("kind", "S32"), ("detail", "S480")])
-COMPRESSIONS = ("lzf", "gzip", "none", "blosc-lz4", "blosc-zstd")  # blosc-*: needs hdf5plugin
+from recorder.diskspace import (
+    RESERVE_BYTES,
+    DiskSpaceError,
+    WriteError,
+    check_free_space,
+    expected_bytes,
+    free_bytes,
+    os_reason,
+    reserve_path,
+    sidecar_path,
+)
+from recorder.layout import (
+    COMPRESSIONS,
+    EVENT_DTYPE,
+    LAYOUT,
+    NOTES,
+    ROW_CHUNK,
+    SCHEMA,
+    SCHEMA_MINOR,
+    STREAMS,
+)
+from recorder.nexus import annotate_nexus
 
-# path -> (dtype, row shape or None for the volume, units, chunk rows)
-ROW_CHUNK = 4096
-LAYOUT: dict[str, tuple[Any, tuple[int, ...] | None, str]] = {
-    "oct/volume": ("u2", None, "counts (OCT intensity), axes x, y, depth"),
-    "oct/t_ns": ("i8", (), "ns"),
-    "oct/t_recv_ns": ("i8", (), "ns"),
-    "oct/frame_index": ("i8", (), "1"),
-    "force/counts": ("i4", (6,), "counts"),
-    "force/status": ("u4", (), "1"),
-    "force/rdt_sequence": ("u4", (), "1"),
-    "force/ft_sequence": ("u4", (), "1"),
-    "force/t_ns": ("i8", (), "ns"),
-    "force/t_recv_ns": ("i8", (), "ns"),
-    "force/wrench": ("f8", (6,), "N,N,N,N*m,N*m,N*m"),
-    "force/tip": ("f8", (3,), "N"),
-    "hexapod/pose": ("f8", (6,), "mm,mm,mm,deg,deg,deg"),
-    "hexapod/t_ns": ("i8", (), "ns"),
-    "hexapod/target": ("f8", (6,), "mm,mm,mm,deg,deg,deg"),
-    "label/force": ("f4", (), "N"),
-    "label/force_vector": ("f4", (3,), "N"),
-    "label/valid": ("?", (), "1"),
-    "estimate/seq": ("i8", (), "1"),
-    "estimate/t_ns": ("i8", (), "ns"),
-    "estimate/frame_index": ("i8", (), "1"),
-    "estimate/horizon": ("i4", (), "frames"),
-    "estimate/force": ("f4", (), "N"),
-    "estimate/latency_ns": ("i8", (), "ns"),
-    "estimate/t_recv_ns": ("i8", (), "ns"),
-    "events": (EVENT_DTYPE, (), "t_ns: ns"),
-}
-STREAMS = {
-    "volume": ("oct/frame_index", "oct/t_ns", "oct/t_recv_ns", "oct/volume"),
-    "label": ("label/force", "label/force_vector", "label/valid"),
-    "wrench": (
-        "force/t_ns", "force/t_recv_ns", "force/rdt_sequence", "force/ft_sequence",
-        "force/status", "force/counts", "force/wrench", "force/tip",
-    ),
-    "pose": ("hexapod/t_ns", "hexapod/pose", "hexapod/target"),
-    "estimate": (
-        "estimate/seq", "estimate/t_ns", "estimate/frame_index", "estimate/horizon",
-        "estimate/force", "estimate/latency_ns", "estimate/t_recv_ns",
-    ),
-    "event": ("events",),
-}  # fmt: skip
-NOTES = {
-    "force/wrench": "sensor frame, SI, bias and tool gravity removed",
-    "force/tip": "needle-tip frame (z along the needle, x from platform x; recorder.transform)",
-    "label/force": "tip force magnitude at each volume's t_ns; NaN where invalid",
-    "oct/t_ns": "de-jittered host time of the middle of the acquisition window",
-    "estimate/seq": "the estimator's own sequence number (a jump: estimates lost on the bus)",
-    "estimate/t_ns": "t_ns of the newest volume the estimate used (/oct/t_ns)",
-    "estimate/frame_index": "frame index of that volume (/oct/frame_index)",
-    "estimate/horizon": "f: the estimate is for the time of frame frame_index + horizon",
-    "estimate/force": "estimated (horizon 0) or predicted (horizon > 0) tip force magnitude",
-    "estimate/latency_ns": "from the volume's publish on the bus to the estimate's publish",
-    "estimate/t_recv_ns": "host time the session received the estimate",
-}
+__all__ = [  # the writer's face; the layout and the disk-space helpers live in their own modules
+    "COMPRESSIONS", "EVENT_DTYPE", "LAYOUT", "NOTES", "SCHEMA", "STREAMS", "DiskSpaceError",
+    "ExperimentWriter", "WriteError", "WriterError", "check_free_space", "expected_bytes",
+    "finalize_in_child", "free_bytes", "reserve_path", "sidecar_path",
+]  # fmt: skip
+
+FINALIZE_TIMEOUT_S = 60.0  # the bounded child that finishes a file after a write error
 
 
 class WriterError(ValueError):
     """Bad input to the writer; the message names the field, what it got and what it needs."""
-
-
-class WriteError(OSError):
-    """Writing the file failed (a full disk, an I/O error); `reason` is the system's word for
-    it ("No space left on device"). Nothing more is written to the file; close() finishes it."""
-
-    def __init__(self, path: Path, reason: str, during: str, code: int | None = None):
-        super().__init__(code or _errno.EIO, f"{path}: write error while {during}: {reason}")
-        self.path, self.reason, self.during = Path(path), reason, during
-        self.t_ns = time.monotonic_ns()
-
-    def __str__(self) -> str:
-        return str(self.strerror)
-
-
-class DiskSpaceError(OSError):
-    """Not enough free space for an experiment; the message names the folder, free and needed."""
-
-
-RESERVE_BYTES = 1 << 20  # kept free beside each file being written: room to close it after ENOSPC
-FINALIZE_TIMEOUT_S = 60.0
-
-
-def _reason(e: BaseException) -> tuple[str, int | None]:
-    """The OS error behind an h5py exception ("No space left on device", 28) when it names one."""
-    text = str(e)
-    code = getattr(e, "errno", None)
-    m = re.search(r"errno = (\d+)", text)
-    if m:
-        code = int(m.group(1))
-    if isinstance(code, int) and code > 0:
-        return os.strerror(code), code
-    first = text.strip().splitlines()[0] if text.strip() else type(e).__name__
-    return first[:200], None
-
-
-def reserve_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.reserve")
-
-
-def sidecar_path(path: Path) -> Path:
-    """Where the final status goes when the file itself could not take it."""
-    return path.with_name(f"{path.name}.status.json")
-
-
-def expected_bytes(
-    duration_s: float,
-    volume_shape: tuple[int, ...],
-    volume_rate_hz: float,
-    wrench_rate_hz: float = 500.0,
-    pose_rate_hz: float = 25.0,
-) -> int:
-    """About how many bytes an experiment of `duration_s` writes, uncompressed: every stream's
-    rows (2 s more than the trajectory: the stop and the drain), 5 % more, the chunk rounding
-    and metadata (8 MiB) and the reserve."""
-    row = {name: np.dtype(dt).itemsize * int(np.prod(shape or ())) for name, (dt, shape, _) in
-           LAYOUT.items() if shape is not None}  # fmt: skip
-    per_volume = 2 * int(np.prod(volume_shape))
-    per_volume += sum(row[n] for n in STREAMS["volume"] if n != "oct/volume")
-    per_volume += sum(row[n] for n in STREAMS["label"]) + sum(row[n] for n in STREAMS["estimate"])
-    per_wrench = sum(row[n] for n in STREAMS["wrench"])
-    per_pose = sum(row[n] for n in STREAMS["pose"])
-    t = max(0.0, float(duration_s)) + 2.0
-    body = t * (volume_rate_hz * per_volume + wrench_rate_hz * per_wrench + pose_rate_hz * per_pose)
-    return int(body * 1.05) + (8 << 20) + RESERVE_BYTES
-
-
-def free_bytes(folder: str | os.PathLike) -> int:
-    p = Path(folder)
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    st = os.statvfs(p)
-    return st.f_bavail * st.f_frsize
-
-
-def check_free_space(folder: str | os.PathLike, needed: int, what: str = "the experiment") -> int:
-    """Free bytes in `folder`'s file system; DiskSpaceError when fewer than `needed`."""
-    free = free_bytes(folder)
-    if free < needed:
-        raise DiskSpaceError(
-            _errno.ENOSPC,
-            f"not enough free space in {folder}: {free} bytes free ({free / 1e6:.1f} MB), "
-            f"{what} needs about {needed} bytes ({needed / 1e6:.1f} MB); free some space or "
-            "record to another folder (--out)",
-        )
-    return free
 
 
 def _field(name: str, value: Any, shape: tuple[int, ...], kind: str) -> np.ndarray:
@@ -298,6 +180,7 @@ class ExperimentWriter:
             f = self._f = h5py.File(self.path, "w", libver="latest")
             a = f.attrs
             a["schema"] = SCHEMA
+            a["schema_minor"] = SCHEMA_MINOR
             a["created_utc"] = created_utc or _dt.datetime.now(_dt.UTC).isoformat()
             a["created_monotonic_ns"] = time.monotonic_ns()
             a["session_id"] = str(session_id)
@@ -324,13 +207,15 @@ class ExperimentWriter:
                 d = f.create_dataset(
                     name, shape=(0, *row), maxshape=(None, *row), dtype=dtype, chunks=chunks, **opts
                 )
-                d.attrs["units"] = units
+                d.attrs["units"] = units if isinstance(units, str) else list(units)
                 if name in NOTES:
                     d.attrs["note"] = NOTES[name]
                 self._ds[name] = d
+            self._t0_ns = int(a["created_monotonic_ns"])
+            annotate_nexus(f, rig_config_text, self.volume_shape)
             f.swmr_mode = True
         except Exception as e:  # nothing is in the file yet: it goes, with its reserve
-            reason, code = _reason(e)
+            reason, code = os_reason(e)
             if self._f is not None:
                 self._close_onto_sink()
             for p in (self.path, self._reserve):
@@ -389,6 +274,8 @@ class ExperimentWriter:
             "force/wrench": _field("force/wrench", wrench, (6,), "f"),
             "force/tip": _field("force/tip", tip, (3,), "f"),
         }
+        vals["force/tip_magnitude"] = np.float64(np.linalg.norm(vals["force/tip"]))
+        vals["force/time_s"] = np.float64((int(vals["force/t_ns"]) - self._t0_ns) / 1e9)
         self._push("wrench", vals)
         self.maybe_flush()
 
@@ -408,6 +295,8 @@ class ExperimentWriter:
             "force/wrench": _field("force/wrench", wrench, (m, 6), "f"),
             "force/tip": _field("force/tip", tip, (m, 3), "f"),
         }
+        cols["force/tip_magnitude"] = np.linalg.norm(np.asarray(cols["force/tip"], float), axis=1)
+        cols["force/time_s"] = (cols["force/t_ns"].astype(np.int64) - self._t0_ns) / 1e9
         for name, col in cols.items():
             self._buf[name].extend(col)
         self.rows["wrench"] += m
@@ -485,7 +374,7 @@ class ExperimentWriter:
         try:
             return fn(*args)
         except Exception as e:
-            reason, code = _reason(e)
+            reason, code = os_reason(e)
             self.failed = WriteError(self.path, reason, during, code)
             raise self.failed from None
 

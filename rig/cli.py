@@ -28,7 +28,7 @@ Besides that protocol, main() maps a declared set of standard and project errors
 - FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError, FileExistsError:
   3, printed as `<filename>: <reason>`;
 - ConnectionRefusedError, ConnectionResetError, ConnectionAbortedError: 4;
-- rig.session.DeviceLost: 4; any other rig.session.SessionError: 1;
+- rig.devices.DeviceLost: 4; any other rig.devices.SessionError: 1;
 - KeyboardInterrupt: 130.
 
 Anything else is a bug, not an input error: it propagates with its traceback (exit status 1).
@@ -52,6 +52,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("rig.commands.serve", "live force estimation from the volume stream"),
     "display": ("rig.commands.display", "live force display (web page or terminal)"),
     "bench": ("rig.bench", "run benchmarks and write docs/benchmarks.md"),
+    "lsl": ("rig.commands.lsl", "the bus as Lab Streaming Layer outlets (for LabRecorder)"),
+    "config": ("rig.commands.config", "show the merged config, its JSON Schema, the default"),
 }
 
 OK, FAILURE, USAGE, BAD_FILE, DEVICE, INTERRUPTED = 0, 1, 2, 3, 4, 130
@@ -103,9 +105,9 @@ def exit_code_of(e: BaseException) -> int | None:
         return BAD_FILE
     if isinstance(e, CONNECTION_ERRORS):
         return DEVICE
-    session = sys.modules.get("rig.session")  # loaded if and only if it can have raised
-    if session is not None and isinstance(e, session.SessionError):
-        return DEVICE if isinstance(e, session.DeviceLost) else FAILURE
+    devices = sys.modules.get("rig.devices")  # loaded if and only if it can have raised
+    if devices is not None and isinstance(e, devices.SessionError):
+        return DEVICE if isinstance(e, devices.DeviceLost) else FAILURE
     return None
 
 

@@ -1,33 +1,62 @@
-"""One validated TOML configuration: the documented default merged with a user file.
+"""One validated TOML configuration: the declared defaults merged with a user file.
 
-Types come from the default file (every key exists there, so an unknown key is a typo); ranges and
-choices come from RULES below, and a few rules that tie keys together from _cross_checks.
-Validation happens before anything connects or binds, and reports every error of a file at once,
-each with the key, the value and the rule, so a bad file never reaches the rig:
+Every key is declared once, in rig/settings.py (type, default, unit, rule, meaning); the rules
+themselves are in rig/rules.py, and a few rules that tie keys together are _cross_checks below.
+An unknown key is a typo; a value of another type than its default, or outside its rule, is
+refused. Validation happens before anything connects or binds, and reports every error of a file
+at once, each with the key, the value and the rule, so a bad file never reaches the rig:
 
     config error: rig.toml: hexapod.url = 'tcp://': must be tcp://HOST:PORT or ... (no host, no port)
 
-Addresses are parsed completely here (scheme, host, port, serial device and baud, the file of a
-replay:// URL), the way the drivers and the bus will read them. A ConfigError carries
-`exit_code = 2`: `rig` prints it (one line per error) and exits 2 (see rig/cli.py).
+Addresses are parsed completely (rig/rules.py), the way the drivers and the bus will read them.
+A ConfigError carries `exit_code = 2`: `rig` prints it (one line per error) and exits 2 (see
+rig/cli.py).
+
+    load(path=None, overrides=None) -> Config     the default, the user file, then overrides
+    cfg.hexapod.url == cfg["hexapod"]["url"]      typed sections that read as mappings too
+    cfg.text, cfg.to_dict(), cfg.replace(hexapod={"url": ...})
 """
 
 from __future__ import annotations
 
 import copy
-import ipaddress
 import math
-import re
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, NamedTuple
-from urllib.parse import parse_qs, urlsplit
 
 import tomli_w
+
+from rig import settings
+from rig.rules import (  # noqa: F401  (re-exported: the rules as rig.config has always named them)
+    BAUDS,
+    DAY_NS,
+    DEVICE_PORT,
+    FORCE_LIMIT,
+    FORMS,
+    INT64,
+    MAX_QUEUE_BYTES,
+    MAX_VOLUME_BYTES,
+    PORT,
+    Rule,
+    address,
+    between,
+    host,
+    host_problem,
+    length,
+    non_empty,
+    non_negative,
+    one_of,
+    pose_limits,
+    positive,
+    unit_vector,
+)
+from rig.settings import SECTIONS, SectionBase, Settings
+
+Section = SectionBase  # one typed [section]; a read-only mapping too
 
 
 class Problem(NamedTuple):
@@ -73,336 +102,7 @@ class ConfigError(ValueError):
         )
 
 
-@dataclass(frozen=True)
-class Rule:
-    """`check(value)` says whether a value passes; `text` is the rule as the error states it.
-
-    `why(value)`, when given, replaces `check`: it returns None for a good value, else what is
-    wrong with it in particular (appended to `text` in brackets).
-    """
-
-    check: Callable[[Any], bool] | None
-    text: str
-    why: Callable[[Any], str | None] | None = None
-
-    def problem(self, value: Any) -> str | None:
-        if self.why is not None:
-            try:
-                reason = self.why(value)
-            except ValueError as e:  # urlsplit: "Invalid IPv6 URL"
-                reason = str(e)
-            return None if reason is None else f"{self.text} ({reason})"
-        try:
-            ok = self.check(value)
-        except (TypeError, ValueError, OverflowError):
-            ok = False
-        return None if ok else self.text
-
-
-def between(lo: float, hi: float, *, lo_open: bool = False) -> Rule:
-    op = "<" if lo_open else "<="
-    if lo_open:
-        return Rule(lambda v: lo < v <= hi, f"must satisfy {lo} {op} value <= {hi}")
-    return Rule(lambda v: lo <= v <= hi, f"must satisfy {lo} {op} value <= {hi}")
-
-
-def positive(hi: float = math.inf) -> Rule:
-    return Rule(lambda v: 0 < v <= hi, f"must be > 0 and <= {hi}")
-
-
-def non_negative(hi: float = math.inf) -> Rule:
-    return Rule(lambda v: 0 <= v <= hi, f"must be >= 0 and <= {hi}")
-
-
-def one_of(*choices: str) -> Rule:
-    return Rule(lambda v: v in choices, f"must be one of {', '.join(map(repr, choices))}")
-
-
-def length(n: int, each: Rule | None = None) -> Rule:
-    def ok(v: list) -> bool:
-        return len(v) == n and (each is None or all(each.problem(x) is None for x in v))
-
-    return Rule(ok, f"must be a list of {n} values" + (f", each {each.text[5:]}" if each else ""))
-
-
-def unit_vector() -> Rule:
-    return Rule(
-        lambda v: len(v) == 3 and abs(math.sqrt(sum(x * x for x in v)) - 1.0) < 1e-6,
-        "must be a unit vector of 3 values",
-    )
-
-
-def non_empty() -> Rule:
-    return Rule(lambda v: v.strip() != "", "must be a non-empty name")
-
-
-# --- addresses ------------------------------------------------------------------------------------
-
-_LABEL = re.compile(r"[A-Za-z0-9_]([A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?")
-BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
-
-
-def host_problem(host: str, *, wildcard: bool = False) -> str | None:
-    """None for a host name, an IPv4 or an IPv6 address (`*` too with `wildcard`); else why not."""
-    if host == "":
-        return "no host"
-    if wildcard and host == "*":
-        return None
-    try:
-        ipaddress.ip_address(host)
-        return None
-    except ValueError:
-        pass
-    labels = host.removesuffix(".").split(".")
-    if (
-        len(host) > 253
-        or not all(_LABEL.fullmatch(x) for x in labels)
-        or all(x.isdigit() for x in labels)  # 300.1.2.3: digits only, but no IPv4 address
-    ):
-        return f"host {host!r} is not a host name or IP address"
-    return None
-
-
-def host() -> Rule:
-    return Rule(None, "must be a host name or IP address, without scheme or port", host_problem)
-
-
-def _host_port_problems(netloc: str, port_min: int, bind: bool) -> list[str]:
-    """What is wrong with `host:port` (`[v6]:port`); bind: `*` host or port, port 0 allowed."""
-    if "@" in netloc:
-        return ["no user name goes in the address"]
-    if netloc.startswith("["):
-        end = netloc.find("]")
-        if end < 0:
-            return ["unclosed '[' around an IPv6 host"]
-        hostname, rest = netloc[1:end], netloc[end + 1 :]
-        if rest and not rest.startswith(":"):
-            return [f"unexpected {rest!r} after the host"]
-        port = rest[1:] if rest else None
-        try:
-            ipaddress.IPv6Address(hostname)
-            problems = []
-        except ValueError:
-            problems = [f"host [{hostname}] is not an IPv6 address"]
-    elif netloc.count(":") > 1:
-        return [f"an IPv6 host goes in brackets, e.g. [{netloc.rsplit(':', 1)[0]}]:PORT"]
-    else:
-        hostname, sep, port = netloc.partition(":")
-        port = port if sep else None
-        bad = host_problem(hostname, wildcard=bind)
-        problems = [bad] if bad else []
-    if port is None or port == "":
-        problems.append("no port")
-    elif bind and port == "*":
-        pass
-    elif not port.isdigit() or not port.isascii():
-        problems.append(f"port {port!r} is not a number in {port_min}..65535")
-    elif not port_min <= int(port) <= 65535:
-        problems.append(f"port {int(port)} is not in {port_min}..65535")
-    return problems
-
-
-def _tcp_problems(url: str, *, bind: bool = False) -> list[str]:
-    u = urlsplit(url)
-    problems = _host_port_problems(u.netloc, 0 if bind else 1, bind)
-    rest = url[len("tcp://") + len(u.netloc) :]
-    if rest:
-        problems.append(f"unexpected {rest!r} after the port")
-    return problems
-
-
-def _serial_problems(url: str) -> list[str]:
-    u = urlsplit(url)
-    problems = []
-    if u.netloc:
-        problems.append(f"{u.netloc!r} is not a device path: write serial:///dev/ttyUSB0")
-    elif not u.path:
-        problems.append("no device path")
-    elif u.path.endswith("/"):
-        problems.append(f"{u.path!r} is a folder, not a device")
-    if "#" in url:
-        problems.append("unexpected '#' (only ?baud=N follows the device)")
-    try:
-        query = parse_qs(u.query, keep_blank_values=True, strict_parsing=bool(u.query))
-    except ValueError:
-        return [*problems, f"query {u.query!r} is not name=value"]
-    for name in query:
-        if name != "baud":
-            problems.append(f"unknown option {name!r} (only baud)")
-    for baud in query.get("baud", []):
-        if not baud.isdigit() or not baud.isascii():
-            problems.append(f"baud {baud!r} is not a number")
-        elif int(baud) not in BAUDS:
-            problems.append(f"baud {int(baud)} is not one of {', '.join(map(str, BAUDS))}")
-    if len(query.get("baud", [])) > 1:
-        problems.append("baud given twice")
-    return problems
-
-
-def _replay_problems(url: str) -> list[str]:
-    path = url[len("replay://") :]  # as drivers.oct.from_config reads it
-    if not path:
-        return ["no file"]
-    p = Path(path)
-    if p.is_dir():
-        return [f"{path} is a directory, not an experiment file"]
-    if not p.is_file():
-        return [f"no such file: {path}"]
-    return []
-
-
-def _named_problems(scheme: str, what: str) -> Callable[[str], list[str]]:
-    return lambda url: [] if url[len(scheme) + 3 :] else [f"no {what}"]
-
-
-def address(*forms: str) -> Rule:
-    """A URL of one of `forms` (keys of FORMS), parsed completely."""
-    texts = [FORMS[f][0] for f in forms]
-    schemes = [t.split("://")[0] for t in texts]
-
-    def why(url: str) -> str | None:
-        scheme, sep, _ = url.partition("://")
-        if not sep:
-            return "not a URL"
-        if scheme not in schemes:
-            return f"scheme {scheme!r} is not {' or '.join(map(repr, schemes))}"
-        problems = FORMS[forms[schemes.index(scheme)]][1](url)
-        return ", ".join(problems) if problems else None
-
-    return Rule(None, f"must be {' or '.join(texts)}", why)
-
-
-FORMS: dict[str, tuple[str, Callable[[str], list[str]]]] = {
-    "tcp": ("tcp://HOST:PORT", _tcp_problems),
-    "tcp-bind": ("tcp://HOST:PORT", lambda url: _tcp_problems(url, bind=True)),
-    "serial": ("serial:///dev/DEVICE?baud=N", _serial_problems),
-    "replay": ("replay://FILE (an experiment file)", _replay_problems),
-    "ipc": ("ipc://PATH", _named_problems("ipc", "path")),
-    "inproc": ("inproc://NAME", _named_problems("inproc", "name")),
-}
-
-
-def pose_limits(mm: float = 1000.0, deg: float = 180.0) -> Rule:
-    def ok(v: list) -> bool:
-        return (
-            len(v) == 6 and all(abs(x) <= mm for x in v[:3]) and all(abs(x) <= deg for x in v[3:])
-        )
-
-    return Rule(ok, f"must be 6 values [X Y Z within +-{mm:g} mm, U V W within +-{deg:g} deg]")
-
-
-PORT = between(0, 65535)  # a port this side listens on (0: ephemeral)
-DEVICE_PORT = between(1, 65535)  # a port on a device it connects to
-FORCE_LIMIT = between(0.01, 36)  # N: below 10 mN a limit sits inside the sensor's noise
-MAX_VOLUME_BYTES = 64 << 20  # one OCT volume (uint16)
-MAX_QUEUE_BYTES = 4 << 30  # the volumes [oct] queue_size holds
-DAY_NS = 86_400 * 10**9
-INT64 = (1 << 63) - 1
-
-# Ranges and choices; a key absent here only has its type checked (and finiteness, and int64).
-RULES: dict[str, Rule] = {
-    "hexapod.url": address("tcp", "serial"),
-    "hexapod.connect_timeout_s": positive(60),
-    "hexapod.read_timeout_s": positive(60),
-    "hexapod.write_timeout_s": positive(60),
-    "hexapod.stop_timeout_s": positive(5),
-    "hexapod.command_rate_hz": positive(1000),
-    "hexapod.pose_rate_hz": positive(1000),
-    "hexapod.reference_timeout_s": positive(3600),
-    "hexapod.max_velocity": positive(50),
-    "hexapod.max_acceleration": positive(10000),
-    "hexapod.workspace_min": pose_limits(),
-    "hexapod.workspace_max": pose_limits(),
-    "tool.needle_axis": unit_vector(),
-    "tool.needle_length_mm": positive(500),
-    "tool.sensor_offset_mm": length(3, between(-500, 500)),
-    "tool.sensor_rotation_deg": length(3, between(-180, 180)),
-    "tool.mass_kg": non_negative(10),
-    "tool.com_mm": length(3, between(-500, 500)),
-    "ftsensor.transport": one_of("udp", "can"),
-    "ftsensor.host": host(),
-    "ftsensor.udp_port": DEVICE_PORT,
-    "ftsensor.tcp_port": DEVICE_PORT,
-    "ftsensor.http_port": DEVICE_PORT,
-    "ftsensor.calibration": one_of("tcp", "http", "config"),
-    "ftsensor.counts_per_force": positive(),
-    "ftsensor.counts_per_torque": positive(),
-    "ftsensor.force_unit": one_of("N", "lbf", "klbf", "kN", "kg", "g"),
-    "ftsensor.torque_unit": one_of("N-m", "N-mm", "lbf-in", "lbf-ft", "kg-cm", "kN-m"),
-    "ftsensor.scale_factors": length(6, between(1, 65535)),
-    "ftsensor.rate_hz": between(1, 7000),
-    "ftsensor.mode": one_of("realtime", "buffered"),
-    "ftsensor.queue_size": between(16, 10_000_000),
-    "ftsensor.rcvbuf_bytes": between(65536, 1 << 30),
-    "ftsensor.start_retries": between(1, 100),
-    "ftsensor.start_retry_timeout_s": positive(10),
-    "ftsensor.stale_periods": between(2, 100000),
-    "ftsensor.max_sequence_jump_s": between(0.01, 60),
-    "ftsensor.sequence_faults_stop": between(1, 1000),
-    "ftsensor.can_interface": non_empty(),
-    "ftsensor.can_channel": non_empty(),
-    "ftsensor.can_bitrate": one_of(125000, 250000, 500000, 1000000),
-    "ftsensor.can_base_id": between(0, 0x7F8),
-    "ftsensor.can_data": one_of("long", "short"),
-    "ftsensor.bias_samples": between(1, 100000),
-    "oct.url": address("tcp", "replay"),
-    "oct.shape": length(3, between(1, 4096)),
-    "oct.rate_hz": positive(10000),
-    "oct.latency_offset_ns": between(-1_000_000_000, 1_000_000_000),
-    "oct.connect_timeout_s": positive(60),
-    "oct.reconnect_backoff_s": positive(60),
-    "oct.reconnect_max_s": positive(600),
-    "oct.queue_size": between(2, 100000),
-    "oct.fov_mm": length(3, positive(100)),
-    "recorder.flush_interval_s": between(0.01, 1.0),
-    "recorder.compression": one_of("lzf", "gzip", "none", "blosc-lz4", "blosc-zstd"),
-    "recorder.queue_size": between(16, 10_000_000),
-    "session.surface_z_mm": between(-100, 100),
-    "session.approach_height_mm": positive(50),
-    "session.approach_speed": positive(10),
-    "session.contact_threshold_n": positive(10),
-    "session.max_approach_mm": positive(50),
-    "session.depth_min_mm": positive(20),
-    "session.depth_max_mm": positive(20),
-    "session.sine_freq_min_hz": positive(50),
-    "session.sine_freq_max_hz": positive(50),
-    "session.spline_knot_s": positive(60),
-    "session.orientation_jitter_deg": non_negative(20),
-    "session.roi_jitter_mm": non_negative(5),
-    "session.retract_mm": positive(50),
-    "session.estimate_wait_s": positive(600),
-    "safety.force_limit_n": FORCE_LIMIT,
-    "safety.estimate_limit_n": FORCE_LIMIT,
-    "safety.predict_limit_n": FORCE_LIMIT,
-    "safety.wrench_stale_periods": between(2, 100000),
-    "safety.volume_stale_periods": between(2, 100000),
-    "safety.estimate_stale_periods": between(2, 100000),
-    "bus.endpoint": address("tcp-bind", "ipc", "inproc"),
-    "bus.estimate_endpoint": address("tcp-bind", "ipc", "inproc"),
-    "bus.hwm": between(1, 1_000_000),
-    "display.host": host(),
-    "display.port": PORT,
-    "display.window_s": positive(3600),
-    "display.update_hz": between(1, 100),
-    "serve.rcvhwm": between(1, 10000),
-    "serve.status_interval_s": non_negative(3600),
-    "mock.host": host(),
-    "mock.seed": between(0, (1 << 32) - 1),
-    "mock.material": one_of("phantom", "tissue"),
-    "mock.surface_z_mm": between(-100, 100),
-    "mock.surface_tilt_deg": length(2, between(-45, 45)),
-    "mock.clock_offset_ns": length(2, between(-DAY_NS, DAY_NS)),
-    "mock.clock_drift_ppm": length(2, between(-1000, 1000)),
-    "mock.jitter_ns": non_negative(100_000_000),
-    "mock.hexapod_velocity": positive(50),
-    "mock.reference_time_s": non_negative(600),
-    "mock.netft_noise_n": non_negative(10),
-    "mock.netft_counts_per_force": positive(),
-    "mock.netft_counts_per_torque": positive(),
-    "mock.oct_rate_hz": positive(10000),
-    "mock.world_rate_hz": between(1000, 20000),
-    "mock.netft_drift_n": non_negative(1),
-}
+RULES: dict[str, Rule] = settings.rules()  # ranges and choices, from the declarations
 
 
 def _size(n: float) -> str:
@@ -602,37 +302,8 @@ def check_value(key: str, value: Any, name: str | None = None) -> Any:
     return merged[section][item]
 
 
-class Section(Mapping):
-    """A read-only view of one table with attribute access (`cfg.hexapod.url`)."""
-
-    def __init__(self, data: Mapping[str, Any]):
-        self._data = MappingProxyType(
-            {k: Section(v) if isinstance(v, Mapping) else v for k, v in data.items()}
-        )
-
-    def __getattr__(self, name: str) -> Any:
-        try:
-            return self._data[name]
-        except KeyError:
-            raise AttributeError(name) from None
-
-    def __getitem__(self, key: str) -> Any:
-        return self._data[key]
-
-    def __iter__(self):
-        return iter(self._data)
-
-    def __len__(self) -> int:
-        return len(self._data)
-
-    def to_dict(self) -> dict:
-        return {k: v.to_dict() if isinstance(v, Section) else v for k, v in self._data.items()}
-
-    def __repr__(self) -> str:
-        return f"Section({self.to_dict()!r})"
-
-
-class Config(Section):
+@dataclass(frozen=True, eq=False)
+class Config(Settings):
     """The merged, validated configuration; `.text` is the full TOML stored in experiment files."""
 
     @property
@@ -643,13 +314,17 @@ class Config(Section):
         """A new validated config with some keys changed, e.g. replace(hexapod={"url": ...})."""
         return from_dict(overrides, base=self.to_dict())
 
+    def __repr__(self) -> str:
+        return f"Config({self.to_dict()!r})"
+
 
 def default_text() -> str:
     return resources.files("rig").joinpath("default.toml").read_text(encoding="utf-8")
 
 
 def default_dict() -> dict:
-    return tomllib.loads(default_text())
+    """The declared defaults (rig/settings.py), which rig/default.toml documents."""
+    return settings.defaults()
 
 
 def from_dict(user: Mapping[str, Any], base: dict | None = None) -> Config:
@@ -661,7 +336,7 @@ def from_dict(user: Mapping[str, Any], base: dict | None = None) -> Config:
     problems += _cross_checks(merged, bad)
     if problems:
         raise ConfigError.of(problems)
-    return Config(merged)
+    return Config(**{name: SECTIONS[name](**merged[name]) for name in SECTIONS})
 
 
 def read_file(path: str | Path) -> dict:

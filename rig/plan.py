@@ -4,11 +4,14 @@ Per experiment: a new motion along the needle axis (depth 1-3 mm past contact; a
 amplitude and frequency, or the cubic spline's random depths in [d0, dmax]), a new tool
 orientation and a new lateral offset of the tip relative to the OCT region of interest. Every
 draw is checked against the hexapod's velocity and acceleration limits before it is kept, so a
-plan never holds a motion the hexapod would refuse.
+plan never holds a motion the hexapod would refuse. `to_max_depth` is the demo's push: a plan
+driven to the deepest point of the range at the fastest allowed sine (`rig session --mock
+--demo-stop`, where the mock phantom passes the default force limit).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping
@@ -142,3 +145,19 @@ def plan_experiments(
                 f"{v_max:.3g} mm/s, {a_max:.3g} mm/s^2; raise session.spline_knot_s"
             )
     return plans
+
+
+def to_max_depth(
+    plan: ExperimentPlan, session: Mapping[str, Any], hexapod: Mapping[str, Any]
+) -> ExperimentPlan:
+    """The plan driven to the deepest point of the range (session.depth_max_mm), fastest sine
+    (capped so its peak speed stays under 90 % of hexapod.max_velocity)."""
+    depth = float(session["depth_max_mm"])
+    if plan.kind == "sine":
+        amp = depth / 2
+        f_cap = 0.9 * hexapod["max_velocity"] / (2 * math.pi * amp)
+        f = min(float(session["sine_freq_max_hz"]), f_cap)
+        return dataclasses.replace(
+            plan, depth_mm=depth, amplitude_mm=amp, offset_mm=amp, frequency_hz=f
+        )
+    return dataclasses.replace(plan, depth_mm=depth)

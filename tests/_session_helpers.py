@@ -77,8 +77,8 @@ class ChildMockRig:
     """
 
     def __init__(self, tmp_dir: Path):
+        from rig.children import MockChild
         from rig.config import load
-        from rig.session import MockChild
 
         self.truth_path = Path(tmp_dir) / "truth.h5"
         self.cfg = load()

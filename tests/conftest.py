@@ -1,8 +1,8 @@
 """Fixtures shared across test modules: one recorded mock session, and a model trained on it.
 
 `recorded_session` records a short session once per test run, through the real `rig session
---mock` code path (`rig.session.run_session`: the mock rig in a child process, the bus, the
-recorder), so the training and live-estimation tests learn from the same kind of files the rig
+--mock` code path (`rig.commands.session.run_session`: the mock rig in a child process, the bus,
+the recorder), so the training and live-estimation tests learn from the same kind of files the rig
 writes. `trained_checkpoint` trains the cheapest model of the zoo (resnet2d-s, single depth maps)
 on it once; the learning test checks what it learned, the estimate-session tests run it live.
 """
@@ -31,11 +31,11 @@ def no_threads_left():
         time.sleep(0.05)
 
 
-# fast approach, no measured-force stop, every depth drawn in the paper's 1-3 mm (not the demo's
-# last-to-max-depth push, whose rate-dependent ~2-3 N peaks a single-frame model cannot fit), and
+# fast approach, no measured-force stop, every depth drawn in the paper's 1-3 mm (no --demo-stop:
+# its last-to-max-depth push has rate-dependent ~2-3 N peaks a single-frame model cannot fit), and
 # ephemeral bus ports so parallel test runs never collide
 RECORD_OVERRIDES = {
-    "session": {"approach_height_mm": 0.3, "approach_speed": 1.0, "mock_last_to_max_depth": False},
+    "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
     "safety": {"force_limit_n": 8.0},
     "bus": {"endpoint": "tcp://127.0.0.1:0", "estimate_endpoint": "tcp://127.0.0.1:0"},
 }
@@ -49,7 +49,8 @@ STEPS = 600
 @pytest.fixture(scope="session")
 def recorded_session(tmp_path_factory) -> dict:
     """3 sine experiments x 6 s on the default mock rig (clock offsets, drift, jitter)."""
-    from rig.session import SessionOptions, run_session
+    from rig.commands.session import run_session
+    from rig.session import SessionOptions
 
     out = tmp_path_factory.mktemp("recorded")
     opts = SessionOptions(

@@ -130,6 +130,19 @@ def test_plot_refuses_an_output_path_that_cannot_be_written(files, tmp_path, whe
     one_line_error(r, BAD_FILE, "plot", files["plots"] if where == "folder" else files["text"])
 
 
+def test_plot_refuses_an_output_that_is_not_a_figure_format_and_writes_nothing(files, tmp_path):
+    out = tmp_path / "figure.h5"
+    r = rig("plot", files["good"], "-o", out, cwd=tmp_path)
+    one_line_error(r, CONFIG, "plot", out)  # 2: usage or config error
+    assert ".png" in r.stderr and not out.exists()
+
+
+def test_plot_without_a_suffix_writes_and_names_a_png(files, tmp_path):
+    r = rig("plot", files["good"], "-o", tmp_path / "figure", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "figure.png").is_file() and "figure.png" in r.stdout
+
+
 # --- train, evaluate --------------------------------------------------------------------------
 
 

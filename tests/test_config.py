@@ -256,3 +256,35 @@ def test_a_single_value_is_checked_by_its_key_rule_under_another_name():
         config.check_value("bus.endpoint", "tcp://127.0.0.1:x", name="--bus")
     only_error(e.value, "--bus", "port 'x'")
     assert config.check_value("bus.endpoint", "tcp://127.0.0.1:0") == "tcp://127.0.0.1:0"
+
+
+def test_a_user_file_gives_exactly_its_values_where_set_and_the_declared_defaults_elsewhere(
+    tmp_path,
+):
+    """(Replaces test_session.py's check of default [mock] values.) Every key, in every section:
+    the user's value where the file sets it, the declaration's default everywhere else."""
+    from rig import settings
+
+    user = {
+        "hexapod": {"url": "serial:///dev/ttyUSB0?baud=115200", "max_velocity": 5},
+        "tool": {"needle_length_mm": 38.5, "com_mm": [0, 0, -20]},
+        "mock": {"clock_offset_ns": [0, 0], "clock_drift_ppm": [0.0, 0.0], "jitter_ns": 0},
+        "safety": {"estimate_stop": True},
+    }
+    f = tmp_path / "rig.toml"
+    f.write_text(
+        '[hexapod]\nurl = "serial:///dev/ttyUSB0?baud=115200"\nmax_velocity = 5\n'
+        "[tool]\nneedle_length_mm = 38.5\ncom_mm = [0, 0, -20]\n"
+        "[mock]\nclock_offset_ns = [0, 0]\nclock_drift_ppm = [0.0, 0.0]\njitter_ns = 0\n"
+        "[safety]\nestimate_stop = true\n"
+    )
+    cfg = config.load(f)
+    for k in settings.keys():
+        got = cfg[k.section][k.name]
+        want = user.get(k.section, {}).get(k.name, k.default)
+        assert got == want, k.dotted
+        if isinstance(k.default, float):  # an integer in the file is held as the declared float
+            assert isinstance(got, float), k.dotted
+        if isinstance(k.default, list) and k.default and isinstance(k.default[0], float):
+            assert all(isinstance(x, float) for x in got), k.dotted
+    assert cfg.to_dict() == config.from_dict(user).to_dict()

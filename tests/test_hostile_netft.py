@@ -343,7 +343,7 @@ def test_random_records_from_the_box_never_wedge_the_tracker(records, base):
             c.handle_datagram(codec.pack_record(rdt, ft, 0, (1, 2, 3, 4, 5, 6)), t)
             c.handle_datagram(junk, t)
             t += 2_000_000
-        n = c.counters()
+        n = c.counters
         assert len(c.delivery._queue) <= 32 and len(c.seq.missing) <= c.seq.history
         assert n["received"] == len(records)
         assert n["delivered"] + n["overflow"] + n["duplicates"] + n["out_of_order"] + n[

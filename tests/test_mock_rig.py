@@ -10,12 +10,14 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mocks.rig import MockRig, config_overrides
+from mocks.rig import SECTIONS, config_overrides
 from rig.config import load
+from rig.testing import MockRig
 
 PORT_ARGS = ["--hexapod-port", "0", "--netft-udp-port", "0", "--netft-tcp-port", "0",
              "--netft-http-port", "0", "--oct-port", "0"]  # fmt: skip
@@ -155,3 +157,48 @@ def test_close_stops_every_thread_and_frees_the_ports(tmp_path):
     host, port = ep["hexapod"]["tcp"].rsplit(":", 1)
     with pytest.raises(OSError):
         socket.create_connection((host, int(port)), timeout=1).close()
+
+
+def test_the_mocks_take_plain_sections_and_never_import_rig(tmp_path):
+    """mocks.rig.MockRig runs on plain dicts (here: read straight from rig/default.toml) in an
+    interpreter that never imports rig, recorder or inference: the rig <-> mocks cycle is gone."""
+    default_toml = Path(__file__).resolve().parent.parent / "rig" / "default.toml"
+    code = f"""
+import sys, tomllib
+from mocks.rig import SECTIONS, MockRig
+with open({str(default_toml)!r}, "rb") as f:
+    cfg = tomllib.load(f)
+cfg["mock"]["material"] = "tissue"
+rig = MockRig({{name: cfg[name] for name in SECTIONS}}, None, serial=False)
+ready = rig.start()
+material = rig.world.material.name
+rig.close()
+leaked = sorted(m for m in sys.modules if m.split(".")[0] in ("rig", "recorder", "inference"))
+print(ready["ready"], material, leaked)
+"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "tissue", "[]"]
+
+
+def test_the_fixture_hands_the_mocks_plain_copies_of_their_sections(mock_rig):
+    assert set(mock_rig.sections) == set(SECTIONS)
+    for name in SECTIONS:
+        assert type(mock_rig.sections[name]) is dict
+        assert mock_rig.sections[name] == mock_rig.cfg[name].to_dict()
+    assert mock_rig.overrides() == config_overrides(mock_rig.endpoints)
+
+
+def test_rig_mock_binds_the_configured_mock_host_unless_host_is_given(tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[mock]\nhost = "localhost"\n')
+    for extra, want in (([], "localhost"), (["--host", "127.0.0.1"], "127.0.0.1")):
+        p, line = _start_mock("--no-serial", "--config", str(cfg), *extra)
+        try:
+            ready = json.loads(line)
+            assert ready["hexapod"]["tcp"].rsplit(":", 1)[0] == want
+            assert ready["netft"]["udp"].rsplit(":", 1)[0] == want
+        finally:
+            p.send_signal(signal.SIGTERM)
+            p.communicate(timeout=20)
+        assert p.returncode == 0

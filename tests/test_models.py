@@ -174,3 +174,83 @@ def test_slim_convs_and_head_use_truncated_normal_std_001():
                    and p.dim() > 1])  # fmt: skip
     assert w.abs().max() <= 0.02
     assert 0.006 < w.std() < 0.01  # std of N(0, .01) truncated at 2 sigma is 0.0088
+
+
+@pytest.mark.parametrize("name", EXPECTED_NAMES)
+def test_the_declarative_table_agrees_with_the_built_model(name):
+    """models.INFO is read without building anything; the built model must say the same."""
+    info = models.info(name)
+    model = models.build(name, history=4)
+    assert type(model).__name__ == info.family and model.input_kind == info.input_kind
+    assert model.frame_stem == info.frame_stem and model.tap_stem == info.tap_stem
+    assert model.history == (4 if info.temporal else 1)
+    shape = models.input_shape(name, 4, size=16)
+    assert len(shape) == {"volume": 4, "depth": 3, "volume1": 3, "depth1": 2}[info.input_kind]
+    if info.temporal:
+        assert shape[0] == 4
+    from inference.data import representation_for
+
+    assert representation_for(info.input_kind) == info.representations[0]
+    if info.input_kind == "volume":
+        assert representation_for(info.input_kind, pseudo=True) in info.representations
+    with torch.no_grad():
+        assert model.eval()(torch.rand(1, *shape)).shape == (1,)  # it accepts that input
+
+
+# sha256 of "key shape dtype" per state_dict entry, from the models of the checkpoint format
+# as it was first released: any rename of a module holding parameters breaks old checkpoints
+STATE_KEYS = {
+    "resnet4d": "619be078ec990d92", "facresnet4d": "1da01e80d701d897",
+    "resnet3d-gru": "757c87c93caeed34", "resnet3d-lstm": "2e491c2a62203caf",
+    "cgru-resnet3d": "fba674a9d09e3e5b", "clstm-resnet3d": "699aafb1e115b94e",
+    "resnet3d-st": "c5c030177f48aaa8", "resnet3d-st-w": "c79a8a7be930030a",
+    "resnet3d-st-d": "6474d3778979e7c7", "facresnet3d-st": "73c75d5271c60ffd",
+    "resnet2d-gru": "aa967248a0d6e677", "resnet2d-lstm": "d6c9d396697d4c9b",
+    "cgru-resnet2d": "19e948aa1e131b82", "clstm-resnet2d": "cfeb03e681370c93",
+    "resnet3d-s": "c5c030177f48aaa8", "resnet3d-s-w": "c79a8a7be930030a",
+    "resnet3d-s-d": "6474d3778979e7c7", "resnet2d-s": "18fee511fb2d9ac9",
+    "resnet2d-s-w": "58d96f99d8e3ee77", "resnet2d-s-d": "5929575ab6bb8de8",
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", EXPECTED_NAMES)
+def test_state_dict_keys_are_those_of_the_released_checkpoint_format(name):
+    import hashlib
+
+    sd = models.build(name).state_dict()
+    text = "\n".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in sd.items())
+    assert hashlib.sha256(text.encode()).hexdigest()[:16] == STATE_KEYS[name]
+
+
+def test_resnet4d_exposes_its_stem_taps_and_trunk():
+    torch.manual_seed(6)
+    model = models.build("resnet4d").eval()
+    x = torch.rand(1, 4, 16, 16, 16)
+    taps = model.stem.fold(x.unsqueeze(2))  # (B, T, kt, C, ...): every tap on every frame
+    assert taps.shape[:4] == (1, 4, 5, 16)
+    torch.testing.assert_close(model.trunk(model.stem.combine(taps)), model(x))
+    per_frame = torch.cat([model.stem.fold(x[:, t : t + 1].unsqueeze(2)) for t in range(4)], 1)
+    torch.testing.assert_close(per_frame, taps)
+
+
+@pytest.mark.parametrize("kind,dims", [("gru", 0), ("lstm", 0), ("gru", 2), ("lstm", 3)])
+def test_recurrent_step_from_the_zero_state_equals_a_step_from_explicit_zeros(kind, dims):
+    torch.manual_seed(7)
+    layer = RecurrentLayer(kind, dims, 2, 3, kernel=3 if dims else 1).eval()
+    for m in (layer.h_gates, getattr(layer, "h_cand", None)):
+        if m is not None:
+            torch.nn.init.uniform_(m.bias, -1, 1)  # a zero state's response is the bias
+    x = torch.randn(2, 4, 2, *(5,) * dims)
+    xp = layer.project(x)
+    zeros = xp.new_zeros((2, 3, *xp.shape[3:]))
+    explicit = zeros if kind == "gru" else (zeros, zeros)
+    first = layer.step(xp[:, 0], None)
+    want = layer.step(xp[:, 0], explicit)
+    for a, b in zip(first if kind == "lstm" else [first], want if kind == "lstm" else [want],
+                    strict=True):  # fmt: skip
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    state, hs = None, []
+    for t in range(4):
+        state = layer.step(xp[:, t], state)
+        hs.append(state if kind == "gru" else state[0])
+    torch.testing.assert_close(torch.stack(hs, 1), layer(x), rtol=0, atol=0)

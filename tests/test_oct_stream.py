@@ -246,7 +246,7 @@ def test_url_must_be_tcp_host_port():
 
 
 def test_send_time_fit_forgets_a_late_start_and_ignores_late_bursts():
-    from drivers.oct.stream import SendTimeFit
+    from drivers.timing import SendTimeFit
 
     rng = np.random.default_rng(4)
     period = 16_666_667
@@ -321,7 +321,7 @@ def test_the_mock_takes_the_surface_at_mid_acquisition_only_once_that_time_has_p
 
 def test_send_time_line_follows_the_few_on_time_frames_when_most_arrive_late():
     """A starved sender or receiver makes most frames late; the line stays on the on-time ones."""
-    from drivers.oct.stream import SendTimeFit
+    from drivers.timing import SendTimeFit
 
     rng = np.random.default_rng(5)
     period = 16_666_667

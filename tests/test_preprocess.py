@@ -15,6 +15,7 @@ from inference.preprocess import (
     depth_matrix,
     downsample_depth,
     downsample_depth_torch,
+    model_frame,
     normalize_minmax,
     pseudo_volume,
     windows,
@@ -162,3 +163,64 @@ def test_windows_of_one_experiment_start_at_history_minus_one():
     assert w.inputs[0].tolist() == [0, 1, 2, 3, 4, 5] and w.targets.tolist() == [7, 8, 9]
     with pytest.raises(ValueError, match="history = 0"):
         windows(10, 0)
+
+
+@pytest.mark.parametrize(
+    "representation", ["volume", "pseudo", "depth", "volume1", "pseudo1", "depth1"]
+)
+def test_a_batch_gives_the_same_frames_bit_for_bit_as_each_volume_alone(renderer, representation):
+    """model_frame maps every volume of a batch (the dataset's chunks) exactly as it maps that
+    volume alone (the streaming estimator's push)."""
+    batch = np.stack([synthetic(renderer, i)[0] for i in range(3)])
+    frames = model_frame(batch, representation)
+    assert frames.dtype == np.float32
+    for k in range(len(batch)):
+        np.testing.assert_array_equal(frames[k], model_frame(batch[k], representation))
+    base = representation.removesuffix("1")
+    want = {"volume": (32, 32, 32), "pseudo": (32, 32, 32), "depth": (32, 32)}[base]
+    assert frames.shape == (3, *want)
+
+
+def test_model_frame_is_the_papers_preprocessing_for_each_representation(renderer):
+    v, _ = synthetic(renderer, 1)
+    np.testing.assert_array_equal(model_frame(v, "volume"), normalize_minmax(downsample_depth(v)))
+    np.testing.assert_array_equal(model_frame(v, "depth"), depth_map(v))
+    np.testing.assert_array_equal(model_frame(v, "pseudo"), pseudo_volume(depth_map(v)))
+    np.testing.assert_array_equal(model_frame(v, "volume1"), model_frame(v, "volume"))
+    with pytest.raises(ValueError, match="'volume2' is not one of"):
+        model_frame(v, "volume2")
+
+
+@pytest.mark.parametrize("representation", ["volume", "pseudo1", "depth"])
+def test_the_datasets_frames_and_the_estimators_frames_of_a_recorded_file_are_identical(
+    tmp_path, representation
+):
+    """The same raw volumes, read from an experiment file: the dataset (through the recorder's
+    reader, preprocessed in chunks, cached) and the streaming estimator (one push at a time)
+    hold bit-identical frames."""
+    from inference import models
+    from inference.data import ForceDataset
+    from inference.runtime import StreamingEstimator
+    from recorder.reader import open_experiment
+    from tests._model_data import write_experiment
+
+    path = write_experiment(tmp_path / "exp-000.h5", n=9, seed=1)
+    single = representation.endswith("1")
+    p = 1 if single else 4
+    ds = ForceDataset([path], representation, p=p, cache_dir=tmp_path / "cache")
+    name = {"volume": "resnet4d", "pseudo1": "resnet3d-s", "depth": "resnet3d-st"}[representation]
+    est = StreamingEstimator(models.build(name, history=p), history=p,
+                             representation=representation, bf16=False)  # fmt: skip
+    with open_experiment(path) as f:
+        raw = [f.volume(i) for i in range(f.n_volumes)]
+    assert len(ds) == len(raw) - p + 1
+    for i, r in enumerate(raw):
+        est.push(r, i, 0)
+        if i + 1 < p:
+            continue
+        x, _ = ds[i + 1 - p]
+        got = est.window().numpy()
+        np.testing.assert_array_equal(got[0] if single else got, x.numpy())
+    # from the cache as well, on a second read
+    again = ForceDataset([path], representation, p=p, cache_dir=tmp_path / "cache")
+    np.testing.assert_array_equal(again.experiments[0].frames, ds.experiments[0].frames)

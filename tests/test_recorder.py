@@ -42,6 +42,8 @@ SCHEMA = {
     "force/t_recv_ns": ("int64", (0,)),
     "force/wrench": ("float64", (0, 6)),
     "force/tip": ("float64", (0, 3)),
+    "force/tip_magnitude": ("float64", (0,)),  # schema 1.1
+    "force/time_s": ("float64", (0,)),  # schema 1.1
     "hexapod/pose": ("float64", (0, 6)),
     "hexapod/t_ns": ("int64", (0,)),
     "hexapod/target": ("float64", (0, 6)),
@@ -72,9 +74,16 @@ def test_a_new_file_holds_every_schema_1_dataset_before_any_append(path, compres
     w = make_writer(path, volume_shape=(32, 32, 430), compression=compression)
     try:
         with h5py.File(path, "r", libver="latest", swmr=True) as f:
-            found = {}
-            f.visititems(lambda n, o: found.update({n: o}) if isinstance(o, h5py.Dataset) else None)
+            found = {"events": f["events"]}
+            for group in ("oct", "force", "hexapod", "label", "estimate"):  # /entry links to them
+                f[group].visititems(
+                    lambda n, o, g=group: found.update({f"{g}/{n}": o})
+                    if isinstance(o, h5py.Dataset) else None
+                )  # fmt: skip
             assert sorted(found) == sorted([*SCHEMA, "events"])
+            assert [k for k in f if k not in ("entry", "events")] == sorted(
+                {name.split("/")[0] for name in SCHEMA}
+            )
             for name, (dtype, shape) in SCHEMA.items():
                 assert (str(found[name].dtype), found[name].shape) == (dtype, shape), name
                 assert found[name].maxshape[0] is None, name

@@ -224,3 +224,31 @@ def test_bf16_auto_follows_the_device_and_rejects_unknown_values():
     assert resolve_bf16(True, torch.device("cpu")) is True
     with pytest.raises(ValueError, match="bf16 = 'yes'"):
         resolve_bf16("yes", torch.device("cpu"))
+
+
+def test_unfused_stem_taps_use_the_models_own_stem_faces_and_equal_the_plain_forward():
+    """fuse=False keeps the model's own Conv4dBN stem: its fold/combine and the model's trunk."""
+    model = _model("resnet4d")
+    est = StreamingEstimator(model, bf16=False, fuse=False)
+    assert est.mode == "stem-taps" and est.net is est.model
+    raw = _raw(7, seed=6)
+    frames = [_dataset_frame(r, "volume") for r in raw]
+    for i, r in enumerate(raw):
+        est.push(r, i, 0)
+        if est.ready():
+            want = _plain_forward(model, frames[i - 5 : i + 1])
+            assert est.estimate() == pytest.approx(want, rel=1e-5)
+
+
+def test_the_inference_copy_patches_no_methods_and_leaves_the_model_untouched():
+    from inference.fusion import LowpConv, inference_copy
+    from inference.models.recurrent import RecurrentLayer
+
+    model = _model("cgru-resnet3d")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    fused = inference_copy(model)
+    layers = [m for m in fused.modules() if isinstance(m, RecurrentLayer)]
+    assert layers and all(not {"recur", "step", "forward"} & set(vars(m)) for m in layers)
+    assert isinstance(layers[0].h_gates, LowpConv)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k

@@ -7,6 +7,7 @@ test_session_faults.py.
 
 from __future__ import annotations
 
+import getpass
 import subprocess
 import sys
 import threading
@@ -18,7 +19,9 @@ import tomli_w
 
 from mocks.truth import open_truth
 from recorder import open_experiment
-from rig.session import Session, SessionOptions, make_plans
+from rig.children import Child
+from rig.devices import SessionError
+from rig.session import Session, SessionOptions, load_config, make_plans
 from tests._session_helpers import (
     FAST,
     NO_LIMIT,
@@ -51,13 +54,6 @@ def _truth_mid(truth, frame_index: np.ndarray) -> np.ndarray:
     idx = np.searchsorted(truth["oct/frame_index"], frame_index)
     assert np.array_equal(truth["oct/frame_index"][idx], frame_index)
     return truth["oct/t_mid_ns"][idx]
-
-
-def test_default_mock_clocks_are_offset_drifting_and_jittered(recorded):
-    m = recorded["session"].cfg["mock"]
-    assert all(o != 0 for o in m["clock_offset_ns"])
-    assert [abs(d) for d in m["clock_drift_ppm"]] == [100.0, 100.0]
-    assert m["jitter_ns"] == 1_000_000
 
 
 def test_ten_second_session_has_600_volumes_and_5000_wrench_samples_without_drops(recorded):
@@ -144,7 +140,80 @@ def test_the_demo_command_line_is_accepted():
         "--mock --experiments 2 --duration 10 --out runs --truth runs/t.h5 --plot".split()
     )
     assert a.mock and a.experiments == 2 and a.duration == 10 and a.plot
-    assert a.truth == Path("runs/t.h5")
+    assert a.truth == Path("runs/t.h5") and not a.demo_stop
+    assert p.parse_args(["--mock", "--demo-stop"]).demo_stop
+    demo = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo:", 1)[1]
+    assert "rig session --mock --demo-stop " in demo.split("\n\n", 1)[0]
+
+
+def test_only_demo_stop_drives_the_last_mock_experiment_to_the_deepest_point():
+    from rig.config import load
+
+    cfg = load()
+    deepest = cfg["session"]["depth_max_mm"]
+    kw = dict(mock=True, experiments=2, duration_s=10.0, seed=1)
+    plain = make_plans(cfg, SessionOptions(**kw))
+    demo = make_plans(cfg, SessionOptions(**kw, demo_stop=True))
+    assert all(p.depth_mm < deepest for p in plain)  # a plain --mock session is not forced
+    assert demo[0] == plain[0] and demo[-1].depth_mm == deepest
+    assert demo[-1].frequency_hz >= plain[-1].frequency_hz
+    with pytest.raises(ValueError, match="--demo-stop needs --mock"):
+        load_config(SessionOptions(demo_stop=True))
+
+
+def test_a_child_is_ready_on_its_json_line_and_refused_without_one():
+    code = "import json, sys, time; print('starting'); print(json.dumps({'x': 1}), flush=True); time.sleep(30)"  # fmt: skip
+    child = Child("the test child", [sys.executable, "-c", code])
+    try:
+        assert child.start(10.0) == {"x": 1} and child.running
+    finally:
+        assert child.close(5.0) is not None and not child.running
+    quiet = Child("the quiet child", [sys.executable, "-c", "import sys; sys.exit('gone')"])
+    with pytest.raises(SessionError, match="the quiet child .* exited: gone"):
+        quiet.start(10.0)
+    slow = Child("the slow child", [sys.executable, "-c", "import time; time.sleep(30)"])
+    with pytest.raises(SessionError, match="no ready line in 0.5 s"):
+        slow.start(0.5)
+    assert not slow.running
+
+
+def test_the_terminal_operator_asks_only_at_a_terminal(monkeypatch):
+    from rig.console import named_operator, terminal_operator
+    from rig.safety import Trip
+
+    trip = Trip("force limit", "x", 0)
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: False, raising=False)
+    assert terminal_operator()(trip) is None  # no terminal: nobody is asked
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: True, raising=False)
+    monkeypatch.setattr("builtins.input", lambda prompt: "y")
+    assert terminal_operator()(trip) == getpass.getuser()
+    assert terminal_operator(quiet=True)(trip) is None
+    monkeypatch.setattr("builtins.input", lambda prompt: "")
+    assert terminal_operator()(trip) is None
+    assert named_operator("mock operator")(trip) == "mock operator"
+
+
+def test_the_display_gets_its_update_rate(monkeypatch):
+    from rich.console import Console
+
+    import rig.display
+    from rig.commands.session import _start_display
+    from rig.config import load
+
+    got: dict = {}
+
+    class FakeDisplay:
+        def __init__(self, **kw):
+            got.update(kw)
+
+        def start(self) -> str:
+            return "http://127.0.0.1:1/"
+
+    monkeypatch.setattr(rig.display, "DisplayServer", FakeDisplay)
+    cfg = load(overrides={"display": {"update_hz": 7.0}})
+    pub = type("Pub", (), {"endpoint": "tcp://127.0.0.1:1"})()
+    assert isinstance(_start_display(Console(quiet=True), cfg, pub), FakeDisplay)
+    assert got["update_hz"] == 7.0 and got["window_s"] == cfg["display"]["window_s"]
 
 
 def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path):

@@ -19,8 +19,8 @@ import pytest
 from mocks.truth import open_truth
 from recorder import open_experiment
 from rig.cli import main as rig
+from rig.commands.session import run_session as run_session_cli
 from rig.session import SessionOptions
-from rig.session import run_session as run_session_cli
 from tests._recorder_helpers import small_filesystem
 from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, write_config
 

@@ -1,5 +1,7 @@
-"""Multi-process training smoke test: torchrun, DistributedDataParallel, gloo on CPU, 2 processes,
-rendezvous on 127.0.0.1."""
+"""Multi-process training: torchrun, DistributedDataParallel, gloo on CPU, 2 processes, rendezvous
+on 127.0.0.1. The two processes end with bit-identical weights (a digest of every process's
+parameters, all-gathered at the end, recorded in the checkpoint and tied to rank 0's saved
+weights), and the training loss, pooled over both processes, falls."""
 
 from __future__ import annotations
 
@@ -8,7 +10,9 @@ import socket
 import subprocess
 import sys
 
-from inference.checkpoint import load_checkpoint
+from inference import models
+from inference.checkpoint import load_checkpoint, load_state
+from inference.train import param_digest, state_path
 from tests._model_data import write_experiments
 
 
@@ -18,7 +22,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_torchrun_two_gloo_processes_train_and_rank0_writes_checkpoint(tmp_path):
+def test_torchrun_two_gloo_processes_train_identical_weights_and_the_loss_falls(tmp_path):
     data = tmp_path / "data"
     write_experiments(data, count=3, n=30)
     out = tmp_path / "ddp.pt"
@@ -36,5 +40,18 @@ def test_torchrun_two_gloo_processes_train_and_rank0_writes_checkpoint(tmp_path)
     ckpt = load_checkpoint(out)
     assert ckpt["world_size"] == 2
     # 60 training windows, 30 per rank, 4 per step: 7 steps per epoch, 2 epochs
-    assert ckpt["metrics"]["step"] == 14
-    assert ckpt["metrics"]["val_mae"] >= 0
+    metrics = ckpt["metrics"]
+    assert metrics["step"] == 14
+    # both processes hold the same parameters at the end, bit for bit ...
+    digests = metrics["rank_param_digests"]
+    assert len(digests) == 2 and digests[0] == digests[1]
+    # ... and the digest is that of the weights rank 0 saved (raw weights, not the EMA)
+    model = models.build("resnet2d-s", history=1)
+    model.load_state_dict(load_state(state_path(out), model_name="resnet2d-s")["model"])
+    assert param_digest(model) == digests[0]
+    # the training loss (mean over both processes' steps of an epoch) falls: the second epoch's
+    # is well under half the first's (measured 0.0142 -> 0.0036 N^2; the run is seeded)
+    losses = [h["train_loss"] for h in metrics["history"]]
+    assert len(losses) == 2
+    assert losses[1] < 0.5 * losses[0], losses
+    assert metrics["val_mae"] < 0.5  # labels are 0 .. 0.5 N: a finite, sane validation error

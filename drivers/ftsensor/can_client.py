@@ -25,11 +25,17 @@ from . import codec
 from .calibration import Calibration
 from .stream import Delivery, FTSensorError, SampleNumberCheck
 
+# the CAN client's own counters, beside Delivery's
+CAN_COUNTERS = ("requests", "timeouts", "foreign_frames", "stale_frames", "send_errors")
 # the Net F/T samples at up to 7000 Hz internally; a sample number may not advance faster
 MAX_BOX_RATE_HZ = 8000.0
 
 
-class CANClient:
+class CANClient(Delivery):
+    """The Net F/T over CAN: a StreamSource (via Delivery) whose producer is the polling thread.
+
+    Constructing it opens it (the bus and the thread); start() polls, stop() stops polling."""
+
     def __init__(
         self,
         *,
@@ -55,7 +61,14 @@ class CANClient:
         self.calibration = calibration
         self.data = data
         self.rate_hz = float(rate_hz)
-        self.delivery = Delivery(rate_hz, queue_size, stale_periods, sequence_faults_stop)
+        super().__init__(
+            rate_hz,
+            queue_size,
+            stale_periods,
+            sequence_faults_stop,
+            name=f"Net F/T on {self.where}",
+            counters=CAN_COUNTERS,
+        )
         self.samples = SampleNumberCheck(
             max(MAX_BOX_RATE_HZ, 2 * self.rate_hz),
             max_sequence_jump_s,
@@ -84,13 +97,6 @@ class CANClient:
         self._answers = 0
         self._sample_last16: int | None = None
         self._sample_unwrapped = 0
-        self.n = {
-            "requests": 0,
-            "timeouts": 0,
-            "foreign_frames": 0,
-            "stale_frames": 0,
-            "send_errors": 0,
-        }
         self._thread = threading.Thread(target=self._run, name="netft-can", daemon=True)
         self._thread.start()
 
@@ -105,7 +111,17 @@ class CANClient:
             self.n["send_errors"] += 1
             raise FTSensorError(f"CAN request 0x{code:02x} on {self.where}: {e}") from None
 
+    @property
+    def running(self) -> bool:
+        return self._streaming.is_set() and not self._closed
+
     def start(self, timeout_s: float = 1.0) -> None:
+        """Poll; an error naming the bus when no answer comes within timeout_s."""
+        self._start_timeout_s = timeout_s
+        super().start()
+
+    def _start_source(self) -> None:
+        timeout_s = self._start_timeout_s
         self._first.clear()
         self._answers = 0
         self._sample_last16 = None
@@ -119,7 +135,7 @@ class CANClient:
                 "check the base address (DIP switches), bit rate and that CAN is selected"
             )
 
-    def stop(self) -> None:
+    def _stop_source(self) -> None:
         self._streaming.clear()
 
     def bias(self) -> None:
@@ -128,19 +144,16 @@ class CANClient:
     def clear_latch(self) -> None:
         self._send(codec.CAN_CLEAR_LATCH)
 
-    def close(self) -> None:
-        if self._closing.is_set():
-            return
+    def _close_source(self) -> None:
         self._streaming.clear()
         self._closing.set()
         self._thread.join(2.0)
         if self._own_bus:
             self.bus.shutdown()
 
-    def counters(self) -> dict:
+    def _extra_counters(self) -> dict:
         return {
-            **self.delivery.n,
-            **self.n,
+            "dropped": self.n["timeouts"],
             "lost": self.n["timeouts"],
             "duplicates": self.samples.repeated,
             "repeated_samples": self.samples.repeated,
@@ -170,7 +183,7 @@ class CANClient:
                 self.n["timeouts"] += 1
             else:
                 self._handle(frames, time.monotonic_ns())
-            self.delivery.check_stall()  # since the last accepted answer, whatever came
+            self.check_stall()  # since the last accepted answer, whatever came
             deadline += period
             now = time.monotonic_ns()
             if deadline < now - 10 * period:  # far behind (a stall): resynchronise, do not burst
@@ -206,7 +219,7 @@ class CANClient:
         return frames
 
     def _handle(self, frames: dict[int, bytes], t_recv_ns: int) -> None:
-        d = self.delivery
+        d = self
         try:
             if self.data == "long":
                 counts, status, sample = codec.unpack_can_long(frames)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from . import calibration as _cal
 from .calibration import Calibration
@@ -13,6 +13,8 @@ from .stream import FTSensorError, WrenchSample
 class ForceSensor:
     """A Net F/T over "udp" (RDT) or "can"; context manager (closes on exit).
 
+    The face of its transport's client, a drivers.source.StreamSource (`source`): the lifecycle,
+    listeners, queue (drop_newest), iteration and counters are the contract's.
     calibration: a Calibration, or None to read it as `calibration_source` says ("tcp", "http"
     or "config", see drivers.ftsensor.calibration.load). Listeners run in the receive thread.
     """
@@ -103,7 +105,7 @@ class ForceSensor:
                 max_sequence_jump_s=max_sequence_jump_s,
                 sequence_faults_stop=sequence_faults_stop,
             )
-        self._delivery = self._client.delivery
+        self._delivery = self.source = self._client
 
     @classmethod
     def from_config(cls, section: dict, **overrides) -> ForceSensor:
@@ -142,7 +144,20 @@ class ForceSensor:
     # --- the face --------------------------------------------------------------------------
 
     def __enter__(self) -> ForceSensor:
+        return self.open()
+
+    def open(self) -> ForceSensor:
+        """The transport is opened on construction (socket bound, bus open): nothing more."""
+        self._client.open()
         return self
+
+    @property
+    def running(self) -> bool:
+        return self._client.running
+
+    def __iter__(self) -> Iterator[WrenchSample]:
+        """Samples until stopped and drained; an unstarted sensor is started first."""
+        return iter(self._client)
 
     def __exit__(self, *exc) -> None:
         self.close()
@@ -171,11 +186,11 @@ class ForceSensor:
 
     def add_listener(self, fn: Callable[[WrenchSample], None]) -> None:
         """fn(sample) runs in the receive thread for each sample, before it is queued."""
-        self._delivery.listeners.append(fn)
+        self._client.add_listener(fn)
 
     def add_stall_listener(self, fn: Callable[[dict], None]) -> None:
         """fn(info) runs in the receive thread when a stall opens ("stall") and ends ("resumed")."""
-        self._delivery.stall_listeners.append(fn)
+        self._client.add_stall_listener(fn)
 
     def add_fault_listener(self, fn: Callable[[dict], None]) -> None:
         """fn(info) runs in the receive thread for each stream fault: kind "sequence" (an
@@ -183,7 +198,7 @@ class ForceSensor:
         `sequence_faults_stop` of them came within the stale period: the stream cannot be trusted,
         trip the stop) or "resync" (the numbering really moved and is followed again); `detail`
         says what came and what was expected."""
-        self._delivery.fault_listeners.append(fn)
+        self._client.add_fault_listener(fn)
 
     @property
     def faults(self) -> list[dict]:
@@ -197,7 +212,7 @@ class ForceSensor:
 
     @property
     def counters(self) -> dict:
-        return self._client.counters()
+        return self._client.counters
 
     @property
     def clock(self):

@@ -11,18 +11,26 @@ record is not handed on, so one bogus record can never take the stream over. Fau
 
 from __future__ import annotations
 
-import threading
-import time
 from collections import deque
-from collections.abc import Callable
 from typing import NamedTuple
 
-from drivers.clockfit import ClockFit
+from drivers.source import SourceError, StreamSource
+from drivers.timing import ClockFit
 
 from .codec import STATUS_ERROR, STATUS_LATCHED, STATUS_SATURATION
 
+# the Net F/T's own counters, beside the common ones (drivers.source.COMMON_COUNTERS)
+NETFT_COUNTERS = (
+    "saturated",
+    "latched",
+    "errors",
+    "sequence_faults",
+    "fault_stops",
+    "resyncs",
+)
 
-class FTSensorError(RuntimeError):
+
+class FTSensorError(SourceError):
     """The force sensor cannot deliver: no data, a bad answer, a closed transport."""
 
 
@@ -243,51 +251,47 @@ class SampleNumberCheck:
         return False
 
 
-class Delivery:
-    """Time-stamps, queues and fans out samples; owns the counters and the stall monitor."""
+class Delivery(StreamSource):
+    """The Net F/T's StreamSource (both transports subclass it): time-stamps each accepted record
+    (ClockFit of t_recv_ns against ft_sequence), counts its status bits, reports sequence faults
+    and judges stalls; the queue (drop_newest: what is queued is never rewritten), listeners and
+    counters are the StreamSource's."""
+
+    __slots__ = ("faults_to_stop", "clock", "_fault_times", "last_ft_sequence", "last_status")
 
     def __init__(
-        self, rate_hz: float, queue_size: int, stale_periods: int, faults_to_stop: int = 3
+        self,
+        rate_hz: float,
+        queue_size: int,
+        stale_periods: int,
+        faults_to_stop: int = 3,
+        *,
+        name: str = "Net F/T",
+        counters: tuple[str, ...] = (),
     ):
-        self.period_ns = 1e9 / rate_hz
-        self.stale_ns = int(stale_periods * self.period_ns)
+        period_ns = 1e9 / rate_hz
+        super().__init__(
+            name=name,
+            queue_size=queue_size,
+            overflow="drop_newest",
+            counters=(*NETFT_COUNTERS, *counters),
+            stale_ns=int(stale_periods * period_ns),
+            period_ns=period_ns,
+        )
         self.faults_to_stop = max(1, int(faults_to_stop))
         # refit about every 100 ms of stream: the fit cost per record stays flat at any rate
-        self.clock = ClockFit(self.period_ns, wrap_bits=32, refit_every=max(16, int(rate_hz / 10)))
-        self.queue_size = int(queue_size)
-        self._queue: deque[WrenchSample] = deque()
-        self._cond = threading.Condition(threading.Lock())
-        self._waiters = 0
-        self.listeners: list[Callable[[WrenchSample], None]] = []
-        self.stall_listeners: list[Callable[[dict], None]] = []
-        self.fault_listeners: list[Callable[[dict], None]] = []
-        self.stalls: list[dict] = []
-        self.faults: deque[dict] = deque(maxlen=256)  # the latest stream faults, for reports
+        self.clock = ClockFit(period_ns, wrap_bits=32, refit_every=max(16, int(rate_hz / 10)))
         self._fault_times: deque[int] = deque(maxlen=self.faults_to_stop)
-        self.last_t_recv_ns: int | None = None
         self.last_ft_sequence: int | None = None
-        self.stalled = False
-        self._lock = threading.Lock()
-        self.n = {
-            "received": 0,
-            "delivered": 0,
-            "overflow": 0,
-            "malformed": 0,
-            "saturated": 0,
-            "latched": 0,
-            "errors": 0,
-            "listener_errors": 0,
-            "stalls": 0,
-            "sequence_faults": 0,
-            "fault_stops": 0,
-            "resyncs": 0,
-        }
         self.last_status = 0
-        self.listener_exceptions: deque[BaseException] = deque(maxlen=8)
+
+    @property
+    def delivery(self) -> Delivery:
+        """The client itself (the name the transports' code and tests have always used)."""
+        return self
 
     def deliver(self, t_recv_ns: int, rdt_seq: int, ft_seq: int, status: int, counts, wrench):
         """Hand on one accepted record (receive thread)."""
-        n = self.n
         if self.stalled:
             self._end_stall(t_recv_ns)
         t_ns = self.clock.update(ft_seq, t_recv_ns)
@@ -295,6 +299,7 @@ class Delivery:
         self.last_t_recv_ns = t_recv_ns
         self.last_ft_sequence = ft_seq
         if status:
+            n = self.n
             self.last_status = status
             if status & STATUS_SATURATION:
                 n["saturated"] += 1
@@ -304,21 +309,7 @@ class Delivery:
                 n["errors"] += 1
         else:
             self.last_status = 0
-        for fn in self.listeners:
-            try:
-                fn(s)
-            except Exception as e:  # a listener bug must not stop acquisition; it is counted
-                n["listener_errors"] += 1
-                self.listener_exceptions.append(e)
-        if len(self._queue) >= self.queue_size:
-            n["overflow"] += 1
-        else:
-            self._queue.append(s)  # deque.append is atomic; the lock is only for waiters
-            n["delivered"] += 1
-            if self._waiters:
-                with self._cond:
-                    self._cond.notify()
-        return s
+        return self._deliver(s)
 
     def report_fault(self, what: str, info: dict, t_ns: int) -> dict:
         """A sequence fault (receive thread): counted, kept, handed to the fault listeners.
@@ -347,86 +338,13 @@ class Delivery:
                 span_ms = (t_ns - times[0]) / 1e6
                 detail += f"; {len(times)} sequence faults within {span_ms:.1f} ms: stream fault"
             ev = {**info, "kind": "sequence", "t_ns": t_ns, "stop": stop, "detail": detail}
-        self.faults.append(ev)
-        for fn in self.fault_listeners:
-            try:
-                fn(ev)
-            except Exception as e:
-                n["listener_errors"] += 1
-                self.listener_exceptions.append(e)
+        self._fault(ev)
         return ev
 
-    def check_stall(self, now_ns: int | None = None) -> bool:
-        """Opens a stall once no record was *accepted* for stale_periods periods.
-
-        The transports call it on every pass of their receive loop, whatever arrived: datagrams
-        or frames that are rejected (foreign, malformed, faulty) never keep it quiet."""
-        if self.stalled or self.last_t_recv_ns is None:
-            return self.stalled
-        now = time.monotonic_ns() if now_ns is None else now_ns
-        if now - self.last_t_recv_ns >= self.stale_ns:
-            self.stalled = True
-            self.n["stalls"] += 1
-            info = {
-                "kind": "stall",
-                "t_ns": now,
-                "last_t_recv_ns": self.last_t_recv_ns,
-                "last_ft_sequence": self.last_ft_sequence,
-                "periods": (now - self.last_t_recv_ns) / self.period_ns,
-                "duration_ns": None,
-            }
-            with self._lock:
-                self.stalls.append(info)
-            self._notify_stall(info)
-        return self.stalled
-
-    def _end_stall(self, t_recv_ns: int) -> None:
-        self.stalled = False
-        with self._lock:
-            info = self.stalls[-1]
-            info["duration_ns"] = t_recv_ns - info["last_t_recv_ns"]
-        self._notify_stall({**info, "kind": "resumed"})
-
-    def _notify_stall(self, info: dict) -> None:
-        for fn in self.stall_listeners:
-            try:
-                fn(info)
-            except Exception as e:
-                self.n["listener_errors"] += 1
-                self.listener_exceptions.append(e)
-
-    def get(self, timeout: float | None = None) -> WrenchSample | None:
-        """The oldest queued sample, waiting up to timeout s (None: forever); None if none."""
-        q = self._queue
-        try:
-            return q.popleft()
-        except IndexError:
-            if timeout is not None and timeout <= 0:
-                return None
-        end = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            self._waiters += 1
-            try:
-                while not q:
-                    left = None if end is None else end - time.monotonic()
-                    if left is not None and left <= 0:
-                        return None
-                    self._cond.wait(left)
-                return q.popleft()
-            finally:
-                self._waiters -= 1
-
-    def drain(self) -> list[WrenchSample]:
-        q = self._queue
-        out = []
-        try:
-            while True:
-                out.append(q.popleft())
-        except IndexError:
-            return out
+    def _stall_detail(self) -> dict:
+        return {"last_ft_sequence": self.last_ft_sequence}
 
     def reset_stream(self) -> None:
         """A new stream (after start): no stall open across the restart."""
-        self.stalled = False
-        self.last_t_recv_ns = None
+        self._reset_stall()
         self._fault_times.clear()

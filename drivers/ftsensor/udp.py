@@ -49,8 +49,11 @@ def local_interface(ip: str, port: int) -> str:
         return probe.getsockname()[0]
 
 
-class RDTClient:
-    """Net F/T RDT over UDP; `delivery` carries queue, listeners, clock fit and counters."""
+class RDTClient(Delivery):
+    """Net F/T RDT over UDP: a StreamSource (via Delivery) whose producer is the receive thread.
+
+    Constructing it opens it (resolves the box, binds the socket, starts the receive thread);
+    start() asks the box to stream, stop() to stop, close() releases the socket."""
 
     def __init__(
         self,
@@ -79,12 +82,18 @@ class RDTClient:
         self.sample_count = int(sample_count)
         self.start_retries = int(start_retries)
         self.start_retry_timeout_s = float(start_retry_timeout_s)
-        self.delivery = Delivery(rate_hz, queue_size, stale_periods, sequence_faults_stop)
+        super().__init__(
+            rate_hz,
+            queue_size,
+            stale_periods,
+            sequence_faults_stop,
+            name=f"Net F/T {host}:{int(port)}",
+        )
         # a forward jump of more than max_sequence_jump_s of records (beyond what the time since
         # the last accepted record could have lost) is no loss burst: a fault
         self.seq = SequenceTracker(
             max_jump=max(int(rate_hz * max_sequence_jump_s), codec.MAX_BUFFERED_RECORDS),
-            period_ns=self.delivery.period_ns,
+            period_ns=self.period_ns,
         )
         self.foreign = 0
         self._to_si = calibration.to_si
@@ -94,8 +103,9 @@ class RDTClient:
         self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self._sock.bind((local, 0))
         self.local_address: tuple[str, int] = self._sock.getsockname()
-        self._sock.settimeout(min(0.05, max(0.002, self.delivery.stale_ns / 4e9)))
+        self._sock.settimeout(min(0.05, max(0.002, self.stale_ns / 4e9)))
         self._first = threading.Event()
+        self._first_pending = True  # the next accepted record sets _first (a flag: no call)
         self._closing = threading.Event()
         self._streaming = False
         self._epoch = 0  # bumped on each start, so the receive thread resets its accounting
@@ -115,10 +125,15 @@ class RDTClient:
                 f"RDT command 0x{command:04x} to {self.address[0]}:{self.address[1]}: {e}"
             ) from None
 
-    def start(self) -> None:
+    @property
+    def running(self) -> bool:
+        return self._streaming and not self._closed
+
+    def _start_source(self) -> None:
         """Start streaming; retried while no record arrives, then an error naming the box."""
         command = codec.CMD_REALTIME if self.mode == "realtime" else codec.CMD_BUFFERED
         self._first.clear()
+        self._first_pending = True
         self._epoch += 1
         self._streaming = True
         for _ in range(self.start_retries):
@@ -132,7 +147,7 @@ class RDTClient:
             "check the address, that RDT is enabled (comrdte) and the firewall"
         )
 
-    def stop(self) -> None:
+    def _stop_source(self) -> None:
         self._streaming = False
         self._send(codec.CMD_STOP)
 
@@ -142,14 +157,8 @@ class RDTClient:
     def clear_latch(self) -> None:
         self._send(codec.CMD_CLEAR_LATCH)
 
-    def close(self) -> None:
-        if self._closing.is_set():
-            return
-        try:
-            if self._streaming:
-                self.stop()
-        except FTSensorError:
-            pass
+    def _close_source(self) -> None:
+        self._streaming = False
         self._closing.set()
         self._thread.join(2.0)
         self._sock.close()
@@ -159,7 +168,7 @@ class RDTClient:
     def _run(self) -> None:
         sock = self._sock
         peer = self.peer
-        check_stall = self.delivery.check_stall
+        check_stall = self.check_stall
         while not self._closing.is_set():
             try:
                 data, addr = sock.recvfrom(65536)
@@ -182,20 +191,21 @@ class RDTClient:
     def handle_datagram(self, data: bytes, t_recv_ns: int) -> None:
         """The receive path for one datagram from the box (public so the benchmark can time it
         alone); the source check is the receive loop's."""
-        d = self.delivery
+        d = self
         if self._seen_epoch != self._epoch:
             self._seen_epoch = self._epoch
             self.seq.reset()
             d.reset_stream()
-        n, rest = divmod(len(data), 36)
-        if rest or n == 0 or n > codec.MAX_BUFFERED_RECORDS:
-            d.n["malformed"] += 1
+        counts_n = d.n
+        records, rest = divmod(len(data), 36)
+        if rest or records == 0 or records > codec.MAX_BUFFERED_RECORDS:
+            counts_n["malformed"] += 1
             return
         k = self._to_si
         tracker = self.seq
         accept = tracker.accept
         for v in codec.RECORD.iter_unpack(data):
-            d.n["received"] += 1
+            counts_n["received"] += 1
             ok = accept(v[0], t_recv_ns)
             if tracker.fault is not None:
                 d.report_fault("rdt_sequence", tracker.fault, t_recv_ns)
@@ -212,13 +222,14 @@ class RDTClient:
                 counts[5] * k[5],
             )
             d.deliver(t_recv_ns, v[0], v[1], v[2], counts, wrench)
-            if not self._first.is_set():
-                self._first.set()  # start() returns on the first *accepted* record
+            if self._first_pending:  # start() returns on the first *accepted* record
+                self._first_pending = False
+                self._first.set()
 
-    def counters(self) -> dict:
+    def _extra_counters(self) -> dict:
         s = self.seq
         return {
-            **self.delivery.n,
+            "dropped": s.lost,
             "lost": s.lost,
             "duplicates": s.duplicates,
             "out_of_order": s.out_of_order,

@@ -1,10 +1,11 @@
 """The FrameGrabber contract every OCT volume source follows (stream, replay, a vendor SDK adapter).
 
-A grabber owns one producer thread. It puts each Volume into a bounded queue (the oldest volume is
-dropped and counted when nobody keeps up: live estimation wants the newest) and hands it to the
-listeners first, in the producer thread, at once (where a stale-stream watchdog or the recorder
-hooks in). Gaps in the device's frame_index are counted as dropped frames, so a lost frame is
-always visible, whoever lost it.
+A FrameGrabber is a drivers.source.StreamSource whose producer is one thread running `_produce`.
+It puts each Volume into a bounded queue with the drop_oldest policy (the oldest volume is dropped
+and counted in `overflow` when nobody keeps up: live estimation wants the newest) and hands it to
+the listeners first, in the producer thread, at once (where a stale-stream watchdog or the
+recorder hooks in). Gaps in the device's frame_index are counted as dropped frames, so a lost
+frame is always visible, whoever lost it.
 """
 
 from __future__ import annotations
@@ -13,13 +14,18 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
+from drivers.source import SourceError, StreamSource
+
 log = logging.getLogger("drivers.oct")
 LOG_INTERVAL_S = 1.0  # at most one log line per event kind per second (with the count since)
+
+# the grabbers' own counters, beside the common ones (drivers.source.COMMON_COUNTERS)
+OCT_COUNTERS = ("corrupted", "reconnects", "disconnects", "resets")
 
 
 class Volume(NamedTuple):
@@ -30,7 +36,7 @@ class Volume(NamedTuple):
     data: np.ndarray  # uint16 (32, 32, 430) or as configured; read-only
 
 
-class OCTError(RuntimeError):
+class OCTError(SourceError):
     """An OCT source that cannot deliver (the message names the source and why)."""
 
 
@@ -42,112 +48,56 @@ Listener = Callable[[Volume], None]
 EventListener = Callable[[str, str], None]
 
 
-class FrameGrabber:
-    """Base of all grabbers: queue, listeners, counters, iteration; subclasses run `_produce`.
+class FrameGrabber(StreamSource):
+    """Base of all grabbers: a StreamSource whose producer thread runs `_produce`.
 
     Lifecycle: `open()` (context-manager enter) connects or opens the source, `start()` starts the
     producer thread, `stop()` stops it (queued volumes stay readable), `close()` (exit) releases
     everything. `get(timeout)` returns the next Volume or None; iteration yields volumes until the
-    grabber is stopped and its queue is empty.
+    grabber is stopped (or its source ends) and its queue is empty, and starts an unstarted one.
     """
 
-    def __init__(self, queue_size: int = 240):
-        if queue_size < 1:
-            raise ValueError(f"queue_size = {queue_size}: must be >= 1")
-        self._queue: deque[Volume] = deque()
-        self._queue_size = queue_size
-        self._cond = threading.Condition()
-        self._listeners: list[Listener] = []
-        self._event_listeners: list[EventListener] = []
+    def __init__(self, queue_size: int = 240, counters: tuple[str, ...] = ()):
+        super().__init__(
+            name=type(self).__name__,
+            queue_size=queue_size,
+            overflow="drop_oldest",
+            counters=(*OCT_COUNTERS, *counters),
+        )
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_index: int | None = None
-        self.counters: dict[str, int] = {
-            "received": 0,
-            "dropped": 0,
-            "corrupted": 0,
-            "reconnects": 0,
-            "disconnects": 0,
-            "overflow": 0,
-            "resets": 0,
-            "listener_errors": 0,
-        }
+        self._event_listeners: list[EventListener] = []
         self.events: deque[tuple[int, str, str]] = deque(maxlen=1000)
         self._logged: dict[str, list] = {}  # kind -> [monotonic time of its last line, not logged]
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> FrameGrabber:
-        return self
-
-    def start(self) -> None:
+    def _start_source(self) -> None:
         if self._thread is not None and self._thread.is_alive():
             return
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
+    def _stop_source(self) -> None:
         self._stop.set()
         self._wake()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=10)
         self._thread = None
-        with self._cond:
-            self._cond.notify_all()
         self._flush_log()
 
-    def close(self) -> None:
-        self.stop()
-
-    def __enter__(self) -> FrameGrabber:
-        return self.open()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def _close_source(self) -> None:
+        self._stop_source()
 
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
     # -- consumers ---------------------------------------------------------------------------
-    def add_listener(self, fn: Listener) -> None:
-        """fn(volume) runs in the producer thread for every volume, before it is queued."""
-        self._listeners.append(fn)
-
     def add_event_listener(self, fn: EventListener) -> None:
         """fn(kind, detail) for disconnects, reconnects, corrupted frames and gaps."""
         self._event_listeners.append(fn)
-
-    def get(self, timeout: float | None = None) -> Volume | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while not self._queue:
-                if not self.running:
-                    return None
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return None
-                self._cond.wait(left if left is not None else 0.5)
-            v = self._queue.popleft()
-            self._cond.notify_all()
-            return v
-
-    def drain(self) -> list[Volume]:
-        with self._cond:
-            out = list(self._queue)
-            self._queue.clear()
-            self._cond.notify_all()
-        return out
-
-    def __iter__(self) -> Iterator[Volume]:
-        while True:
-            v = self.get(timeout=0.5)
-            if v is not None:
-                yield v
-            elif not self.running:
-                with self._cond:
-                    if not self._queue:
-                        return
 
     # -- producer side -----------------------------------------------------------------------
     def _run(self) -> None:
@@ -156,8 +106,11 @@ class FrameGrabber:
         except Exception as e:  # a producer bug must be visible, not a silent dead thread
             self._event("error", f"{type(e).__name__}: {e}")
             log.exception("%s producer failed", type(self).__name__)
+        finally:
+            self._wake_consumers()  # a get() waiting on a source that ended returns at once
 
     def _produce(self) -> None:
+        """The producer: loop until self._stop is set, _track_index and _deliver each volume."""
         raise NotImplementedError
 
     def _wake(self) -> None:
@@ -169,8 +122,9 @@ class FrameGrabber:
         for fn in list(self._event_listeners):
             try:
                 fn(kind, detail)
-            except Exception:
-                self.counters["listener_errors"] += 1
+            except Exception as e:
+                self.n["listener_errors"] += 1
+                self.listener_exceptions.append(e)
 
     def _log_event(self, kind: str, detail: str) -> None:
         """One line per kind per LOG_INTERVAL_S: a stream of bad frames must not flood stderr.
@@ -200,35 +154,22 @@ class FrameGrabber:
         if last is None:
             return False
         if frame_index <= last:
-            self.counters["resets"] += 1
+            self.n["resets"] += 1
             self._event("reset", f"frame_index {frame_index} after {last}: device restarted")
             return True
         gap = frame_index - last - 1
         if gap:
-            self.counters["dropped"] += gap
+            self.n["dropped"] += gap
             self._event("gap", f"{gap} frames lost between frame_index {last} and {frame_index}")
         return False
 
     def _wait_room(self) -> bool:
         """Block until the queue has room (offline sources lose nothing); False when stopped."""
-        with self._cond:
-            while len(self._queue) >= self._queue_size:
-                if self._stop.is_set():
-                    return False
-                self._cond.wait(0.1)
-        return not self._stop.is_set()
+        return super()._wait_room(self._stop)
 
-    def _deliver(self, vol: Volume) -> None:
-        self.counters["received"] += 1
-        for fn in list(self._listeners):
-            try:
-                fn(vol)
-            except Exception:
-                self.counters["listener_errors"] += 1
-                log.exception("OCT listener failed")
-        with self._cond:
-            if len(self._queue) >= self._queue_size:
-                self._queue.popleft()
-                self.counters["overflow"] += 1
-            self._queue.append(vol)
-            self._cond.notify()
+    def _deliver(self, vol: Volume) -> Volume:
+        self.n["received"] += 1
+        return super()._deliver(vol)
+
+    def _on_listener_error(self, e: BaseException) -> None:
+        log.error("%s: listener failed: %s: %s", type(self).__name__, type(e).__name__, e)

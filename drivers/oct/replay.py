@@ -42,9 +42,9 @@ class ReplayGrabber(FrameGrabber):
         self.n_volumes = 0
         self.done = False
 
-    def open(self) -> ReplayGrabber:
+    def _open_source(self) -> None:
         if self._file is not None:
-            return self
+            return
         try:
             f = h5py.File(self.path, "r", swmr=True, locking=False)
         except OSError as e:
@@ -59,14 +59,9 @@ class ReplayGrabber(FrameGrabber):
             raise OCTError(f"replay {self.path}: /oct datasets differ in length {n}")
         self._file = f
         self.n_volumes = n[0]
-        return self
 
-    def start(self) -> None:
-        self.open()
-        super().start()
-
-    def close(self) -> None:
-        self.stop()
+    def _close_source(self) -> None:
+        super()._close_source()
         if self._file is not None:
             self._file.close()
             self._file = None

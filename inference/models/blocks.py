@@ -64,6 +64,17 @@ class Conv4dBN(nn.Sequential):
             layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
 
+    def fold(self, x: torch.Tensor) -> torch.Tensor:
+        """Every temporal tap on every frame (per frame: cacheable), Conv4d.fold."""
+        return self[0].fold(x)
+
+    def combine(self, y: torch.Tensor) -> torch.Tensor:
+        """The rest, from the folded taps: shift-add, BN, ReLU. `combine(fold(x)) == self(x)`."""
+        z = self[0].combine(y)
+        for m in list(self)[1:]:
+            z = m(z)
+        return z
+
 
 def pad_channels(x: torch.Tensor, cout: int, dim: int = 1) -> torch.Tensor:
     """Zero-pad the channel axis centred: lower ceil(delta/2), upper the rest (16 -> 32: 8 + 8)."""

@@ -51,11 +51,25 @@ def _layer(dims: int, cin: int, cout: int, kernel: int, bias: bool) -> nn.Module
     return m
 
 
+def zero_response(m: nn.Module, like: torch.Tensor) -> torch.Tensor:
+    """What the state layer `m` gives for an all-zero state: its bias at every position
+    (broadcastable against `like`). A layer may say so itself (`bias_map()`, the fused convs of
+    inference.fusion)."""
+    if hasattr(m, "bias_map"):
+        return m.bias_map()
+    return m.bias.view((1, -1) + (1,) * (like.dim() - 2))
+
+
 class RecurrentLayer(nn.Module):
     """One BN-GRU or BN-LSTM layer over a sequence (B, T, C, *spatial); dims 0 = fully connected.
 
     `project(x)` is the per-frame part (input convs + input BN, all frames at once);
-    `recur(xp)` the sequential part. `forward` returns all hidden states (B, T, F, *spatial).
+    `step(x, state)` one time step on a projected frame (state None: the zero initial state);
+    `recur(xp)` the sequential part (steps from the zero state). `forward` returns all hidden
+    states (B, T, F, *spatial).
+
+    The zero state is not materialised: a state convolution of zeros is its bias, and u*h, c*f
+    vanish, so the first step skips the state convolutions and gives the same numbers.
     """
 
     def __init__(self, kind: str, dims: int, cin: int, hidden: int, kernel: int = 1) -> None:
@@ -79,24 +93,34 @@ class RecurrentLayer(nn.Module):
         y = self.x_bn(self.x_proj(x.flatten(0, 1)))
         return y.view(b, t, *y.shape[1:])
 
-    def recur(self, xp: torch.Tensor) -> torch.Tensor:
+    def step(self, x: torch.Tensor, state=None):
+        """One time step on the projected frame x (B, gates*F, *spatial). state: GRU h, LSTM
+        (h, c), or None for the zero initial state. Returns the new state (GRU: h; LSTM: (h, c));
+        the hidden state is h."""
         f = self.hidden
-        h = xp.new_zeros((xp.shape[0], f, *xp.shape[3:]))
-        c = torch.zeros_like(h)
-        out = []
+        if self.kind == "gru":
+            if state is None:
+                ru = torch.sigmoid(x[:, : 2 * f] + zero_response(self.h_gates, x))
+                cand = torch.tanh(x[:, 2 * f :] + zero_response(self.h_cand, x))
+                return (1 - ru[:, f:]) * cand
+            h = state
+            ru = torch.sigmoid(x[:, : 2 * f] + self.h_gates(h))
+            r, u = ru[:, :f], ru[:, f:]
+            cand = torch.tanh(x[:, 2 * f :] + self.h_cand(r * h))
+            return u * h + (1 - u) * cand
+        h, c = (None, None) if state is None else state
+        z = x + (zero_response(self.h_gates, x) if h is None else self.h_gates(h))
+        j, i, fg, o = z.split(f, dim=1)
+        ij = torch.sigmoid(i) * torch.tanh(j)
+        c = ij if c is None else c * torch.sigmoid(fg + 1.0) + ij
+        return torch.sigmoid(o) * torch.tanh(c), c
+
+    def recur(self, xp: torch.Tensor) -> torch.Tensor:
+        """All hidden states (B, T, F, *spatial) of the projected sequence xp, from zero."""
+        out, state = [], None
         for t in range(xp.shape[1]):
-            x = xp[:, t]
-            if self.kind == "gru":
-                ru = torch.sigmoid(x[:, : 2 * f] + self.h_gates(h))
-                r, u = ru[:, :f], ru[:, f:]
-                cand = torch.tanh(x[:, 2 * f :] + self.h_cand(r * h))
-                h = u * h + (1 - u) * cand
-            else:
-                z = x + self.h_gates(h)
-                j, i, fg, o = z.split(f, dim=1)
-                c = c * torch.sigmoid(fg + 1.0) + torch.sigmoid(i) * torch.tanh(j)
-                h = torch.sigmoid(o) * torch.tanh(c)
-            out.append(h)
+            state = self.step(xp[:, t], state)
+            out.append(state if self.kind == "gru" else state[0])
         return torch.stack(out, dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

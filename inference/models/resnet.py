@@ -5,7 +5,9 @@ c, 2c, 4c, stride 2 in the first block of every module), global average pooling,
 Every model returns (B,) forces. `frame_stem` tells a streaming estimator whether the first layers
 work on each frame alone: then `encode_frames(x)` is that per-frame part (per-frame in eval mode;
 in training its batch norm pools statistics over the whole batch) and `forward_encoded(z)` the rest,
-with `forward(x) == forward_encoded(encode_frames(x))`.
+with `forward(x) == forward_encoded(encode_frames(x))`. `tap_stem` (ResNet4D) tells it that the
+stem is one Conv4dBN whose temporal taps are per frame: `forward(x) == trunk(stem(x[:, :, None]))`
+and `stem(x) == stem.combine(stem.fold(x))`, where `stem.fold` runs every tap on every frame.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class ForceModel(nn.Module):
 
     input_kind = "volume"
     frame_stem = False
+    tap_stem = False
 
     def encode_frames(self, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError(f"{type(self).__name__} has no per-frame first layers")
@@ -52,6 +55,7 @@ class ResNet4D(ForceModel):
         super().__init__()
         self.factorize = factorize
         self.frame_stem = factorize  # its first conv has temporal kernel 1
+        self.tap_stem = not factorize  # its stem's taps are per frame (stem.fold / stem.combine)
         if factorize:
             self.stem_frame = Conv4dBN(1, c, (1, 5, 5, 5), (1, 2, 2, 2))
             self.stem_time = Conv4dBN(c, c, (5, 1, 1, 1))
@@ -70,15 +74,17 @@ class ResNet4D(ForceModel):
     def forward_encoded(self, z: torch.Tensor) -> torch.Tensor:
         if not self.factorize:
             return super().forward_encoded(z)
-        return self._trunk(self.stem_time(z))
+        return self.trunk(self.stem_time(z))
 
-    def _trunk(self, z: torch.Tensor) -> torch.Tensor:
+    def trunk(self, z: torch.Tensor) -> torch.Tensor:
+        """Everything after the stem: the residual stages, pooling over (T, D, H, W), the head.
+        z: the stem's output (B, T, C, D', H', W') -> (B,) force."""
         return self.fc(self.stages(z).mean(dim=(1, 3, 4, 5))).squeeze(-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.factorize:
             return super().forward(x)
-        return self._trunk(self.stem(x.unsqueeze(2)))
+        return self.trunk(self.stem(x.unsqueeze(2)))
 
 
 class CNNRNN(ForceModel):

@@ -30,8 +30,9 @@ from mocks.oct.render import Renderer, Surface
 
 SurfaceProvider = Callable[[int], Surface]
 
-# how long after t_mid the surface is taken: the world has committed its state at t_mid by then
-STATE_SETTLED_NS = 2_000_000
+# how long after t_mid the surface is taken: the world has integrated past t_mid on its 1 kHz grid
+# by then (it advances to now on each query), and the rest of the window is left for rendering
+STATE_SETTLED_NS = 1_000_000
 
 _FAULT_KEYS = (
     "drop_next",

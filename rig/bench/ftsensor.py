@@ -75,7 +75,7 @@ def _cost(n: int) -> list[str]:
         for i, d in enumerate(datagrams):
             client.handle_datagram(d, t + i * step)
         dt = time.perf_counter_ns() - t0
-        assert client.counters()["delivered"] == n
+        assert client.counters["delivered"] == n
         client.close()
         rows.append(f"| {label} | {dt / n / 1000:.1f} |")
     chain = ForceChain.from_tool(tool)

@@ -20,7 +20,7 @@ from mocks.rig import DEFAULT_PORTS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = parser
     p.add_argument("--config", type=Path, help="rig TOML ([mock], [tool], [ftsensor], [oct])")
-    p.add_argument("--host", default="127.0.0.1", help="address every server binds")
+    p.add_argument("--host", help="address every server binds (default: [mock] host)")
     p.add_argument("--hexapod-port", type=int, default=DEFAULT_PORTS["hexapod"], metavar="P")
     p.add_argument("--no-serial", action="store_true", help="no RS-232 pseudo-terminal")
     p.add_argument("--netft-udp-port", type=int, default=DEFAULT_PORTS["netft_udp"], metavar="P")
@@ -48,7 +48,7 @@ def _check_port(name: str, port: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mocks.rig import MockRig
+    from mocks.rig import SECTIONS, MockRig
     from rig.cli import UsageError
     from rig.commands.session import writable_file
     from rig.config import check_value, load
@@ -64,8 +64,10 @@ def run(args: argparse.Namespace) -> int:
         _check_port(f"--{name.replace('_', '-')}-port", port)
     if bool(args.can_interface) != bool(args.can_channel):
         raise UsageError("--can-interface and --can-channel go together")
-    check_value("mock.host", args.host, "--host")
+    if args.host is not None:
+        check_value("mock.host", args.host, "--host")
     cfg = load(args.config)
+    host = cfg.mock.host if args.host is None else args.host
     if args.truth is not None:
         writable_file(args.truth, "--truth")
     can = (args.can_interface, args.can_channel) if args.can_channel else None
@@ -75,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    rig = MockRig(cfg, args.truth, host=args.host, ports=ports, serial=not args.no_serial, can=can)
+    sections = {name: cfg[name].to_dict() for name in SECTIONS}  # plain values: mocks never see rig
+    rig = MockRig(sections, args.truth, host=host, ports=ports, serial=not args.no_serial,
+                  can=can)  # fmt: skip
     try:
         try:
             ready = rig.start()

@@ -113,6 +113,16 @@ def run(args: argparse.Namespace) -> int:
     from recorder import ExperimentFileError
 
     out = args.out or args.file.with_suffix(".png")
+    if not out.suffix:
+        out = out.with_suffix(".png")
+    kinds = _figure_kinds()
+    if out.suffix.lstrip(".").lower() not in kinds:
+        from rig.cli import UsageError
+
+        raise UsageError(
+            f"--out {out}: {out.suffix!r} is not a figure format; use one of "
+            + ", ".join(f".{k}" for k in sorted(kinds))
+        )
     try:
         plot_experiment(args.file, out)
     except ExperimentFileError as e:  # missing, a folder, not ours, truncated: one line
@@ -120,3 +130,9 @@ def run(args: argparse.Namespace) -> int:
         return e.exit_code
     print(f"plot: {out}")
     return 0
+
+
+def _figure_kinds() -> set[str]:
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    return set(FigureCanvasBase.get_supported_filetypes())

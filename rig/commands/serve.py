@@ -1,8 +1,14 @@
-"""`rig serve`: live force estimation from the bus's volume stream (see rig.serve)."""
+"""`rig serve`: live force estimation from the bus's volume stream (see rig.serve).
+
+Once serving, it prints one JSON ready line on stdout (`{"ready": "serve", "model": ...,
+"estimate_endpoint": ...}`: what `rig session --estimate` waits for); the status lines and the
+final stats go to stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -72,6 +78,11 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    # the one line on stdout: what a parent process (rig session --estimate) waits for
+    ready = {"ready": "serve", "model": estimator.model_name, "history": estimator.history,
+             "horizon": estimator.horizon, "device": args.device, "bus_in": bus_in,
+             "estimate_endpoint": service.pub.endpoint}  # fmt: skip
+    print(json.dumps(ready), flush=True)
     try:
         service.run()
     except KeyboardInterrupt:

@@ -1,5 +1,9 @@
 """`rig session`: an acquisition session (connect, reference, tare, find contact, N experiments).
 
+`run_session(opts)` is the whole command: the mock rig (`--mock`) and the estimator (`--estimate`)
+in child processes (rig.children), the bus publisher, the display (`--display`), the Session
+(rig.session: devices, safety path, fan-out, procedure), then the summary (rig.console).
+
 Exit status: 0 when every experiment completed or was stopped by the safety path as designed
 (the stop is the feature working), 1 when a device failed and the session aborted, 2 for a
 configuration refused before any motion, 3 for an output folder (or truth file) that cannot be
@@ -11,8 +15,29 @@ from __future__ import annotations
 
 import argparse
 import errno
+import json
 import os
+import sys
 from pathlib import Path
+
+from rich.console import Console
+
+from rig import bus
+from rig.children import EstimatorChild, MockChild
+from rig.cli import UsageError
+from rig.config import ConfigError
+from rig.console import (
+    Progress,
+    named_operator,
+    report_failures,
+    report_limit,
+    summary_table,
+    terminal_operator,
+)
+from rig.devices import SessionError
+from rig.plan import ExperimentPlan
+from rig.procedure import ExperimentResult
+from rig.session import Session, SessionOptions, load_config, make_plans, session_id_now
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mock",
         action="store_true",
         help="start the whole mock rig in a child process on ephemeral ports and use it",
+    )
+    parser.add_argument(
+        "--demo-stop",
+        action="store_true",
+        help="with --mock: drive the last experiment to session.depth_max_mm at the fastest "
+        "allowed sine, past the mock phantom's force limit, to show the threshold stop "
+        "(make demo)",
     )
     parser.add_argument("--experiments", type=int, default=1, metavar="N")
     parser.add_argument("--trajectory", choices=("sine", "spline"), default="sine")
@@ -75,11 +107,10 @@ def writable_file(path: Path, flag: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.cli import UsageError
-    from rig.session import SessionOptions, load_config, run_session
-
     if args.truth is not None and not args.mock:
         raise UsageError("--truth needs --mock (a real rig has no truth file)")
+    if args.demo_stop and not args.mock:
+        raise UsageError("--demo-stop needs --mock (it pushes past the mock phantom's limit)")
     opts = SessionOptions(
         config_path=args.config,
         mock=args.mock,
@@ -97,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         estimate=args.estimate,
         estimate_device=args.estimate_device,
         no_sensor=args.no_sensor,
+        demo_stop=args.demo_stop,
     )
     # refused here, before anything connects, binds or is written: one line on stderr
     if args.estimate is not None and not args.estimate.is_file():
@@ -108,3 +140,162 @@ def run(args: argparse.Namespace) -> int:
     if args.truth is not None:
         writable_file(args.truth, "--truth")
     return run_session(opts)
+
+
+# --- the whole command ----------------------------------------------------------------------------
+
+
+def _start_display(console: Console, cfg, publisher: bus.Publisher):
+    """The live display on the session's bus, or None: a viewer never keeps a session from
+    running (its failure is one line)."""
+    from rig.display import DisplayServer  # the web server: only with --display
+
+    d, sf = cfg["display"], cfg["safety"]
+    display = DisplayServer(
+        bus=publisher.endpoint,
+        estimates=cfg["bus"]["estimate_endpoint"],
+        host=d["host"],
+        port=d["port"],
+        force_limit=sf["force_limit_n"],
+        estimate_limit=sf["estimate_limit_n"],
+        predict_limit=sf["predict_limit_n"],
+        window_s=d["window_s"],
+        update_hz=d["update_hz"],
+        oct_rate_hz=cfg["oct"]["rate_hz"],
+    )
+    try:
+        console.print(f"display: {display.start()}")
+    except Exception as e:  # logged: the session runs without its viewer
+        console.print(f"display: not started ({e})", markup=False)
+        return None
+    return display
+
+
+def run_session(opts: SessionOptions) -> int:
+    """`rig session`: children, bus, display, the Session, the summary; the exit status."""
+    console = Console(stderr=False, highlight=False, soft_wrap=True)
+    try:
+        cfg = load_config(opts)
+        plans = make_plans(cfg, opts)
+    except (ConfigError, ValueError) as e:
+        console.print(f"rig session: refused before any motion: {e}", markup=False)
+        return 2
+    if opts.demo_stop:
+        console.print(
+            f"demo stop: the last experiment goes to session.depth_max_mm = "
+            f"{plans[-1].depth_mm:g} mm, past the {cfg['safety']['force_limit_n']:g} N force "
+            "limit of the mock phantom, to show the threshold stop"
+        )
+    session_id = opts.session_id or session_id_now()
+    out_dir = Path(opts.out) / session_id
+    mock: MockChild | None = None
+    estimator: EstimatorChild | None = None
+    publisher: bus.Publisher | None = None
+    display = None
+    results: list[ExperimentResult] = []
+    failures: list[str] = []
+    failure: str | None = None
+    interrupted = False
+    try:
+        if opts.mock:
+            if opts.truth is not None:
+                Path(opts.truth).parent.mkdir(parents=True, exist_ok=True)
+            mock = MockChild(opts.config_path, opts.truth, opts.mock_args)
+            ready = mock.start()
+            from mocks.rig import config_overrides  # the mock's endpoints: only with --mock
+
+            cfg = cfg.replace(**config_overrides(ready))
+            console.print(f"mock rig: {json.dumps(ready)}", markup=False, highlight=False)
+        try:
+            publisher = bus.Publisher.from_config(cfg["bus"])
+            console.print(f"bus: publishing volume, wrench, pose, event on {publisher.endpoint}")
+        except bus.BusError as e:
+            if opts.estimate is not None:  # the estimator lives on the volume stream
+                raise SessionError(f"bus: cannot publish volumes for the estimator: {e}") from e
+            console.print(f"bus: not publishing ({e})", markup=False)
+        if opts.estimate is not None:
+            estimator = EstimatorChild(
+                Path(opts.estimate), publisher.endpoint, cfg["bus"]["estimate_endpoint"],
+                opts.config_path, opts.estimate_device,
+            )  # fmt: skip
+            console.print(f"estimator: starting rig serve --checkpoint {opts.estimate}")
+            ep = estimator.start(cfg["session"]["estimate_wait_s"])
+            cfg = cfg.replace(bus={"estimate_endpoint": ep})
+            console.print(f"estimator: publishing estimate on {ep}", markup=False)
+        if opts.display and publisher is not None:
+            display = _start_display(console, cfg, publisher)
+        if opts.clear_stops_as is not None:
+            decide = named_operator(opts.clear_stops_as)
+        elif opts.mock and not sys.stdin.isatty():
+            decide = named_operator("mock operator")
+            console.print(
+                "mock rig: a simulated operator clears each stop, so every experiment runs "
+                "(on a real rig the latch waits for you)"
+            )
+        else:
+            decide = terminal_operator(opts.quiet)
+        session = Session(
+            cfg, plans, out_dir, session_id, console=console, quiet=opts.quiet,
+            publisher=publisher, decide=decide, listen_bus=True,
+            require_estimates=bool(cfg["safety"]["estimate_stop"] or opts.estimate is not None),
+            estimator_info={"checkpoint": str(opts.estimate)} if opts.estimate else None,
+        )  # fmt: skip
+        limit = cfg["safety"]["force_limit_n"]
+
+        def progress(plan: ExperimentPlan) -> Progress | None:
+            return None if opts.quiet else Progress(console, plan, limit)
+
+        try:
+            results = session.run(progress)
+        except Exception as e:  # the session already closed its files with the reason
+            results = session.results
+            failure = session.failure or f"{type(e).__name__}: {e}"
+        failure = failure or session.failure
+        interrupted = session.interrupted
+        failures += session.failures
+    except KeyboardInterrupt:
+        interrupted = True
+    except SessionError as e:
+        failure = str(e)
+    finally:
+        if display is not None:
+            try:
+                display.close()
+            except Exception as e:  # counted and reported below
+                failures.append(f"display close: {type(e).__name__}: {e}")
+        if estimator is not None:
+            estimator.close()
+            failures += estimator.failures
+        if publisher is not None:
+            publisher.close()
+        if mock is not None:
+            mock.close()
+            failures += mock.failures
+    return _report(console, opts, cfg, out_dir, results, failures, failure, interrupted)
+
+
+def _report(console: Console, opts: SessionOptions, cfg, out_dir: Path,
+            results: list[ExperimentResult], failures: list[str], failure: str | None,
+            interrupted: bool) -> int:  # fmt: skip
+    if results:
+        console.print(summary_table(results, cfg["safety"]["force_limit_n"]))
+    report_limit(console, results, cfg["safety"]["force_limit_n"], cfg["session"]["force_sensor"])
+    report_failures(console, failures)
+    files = [r.path for r in results if r.path is not None]
+    if files:
+        console.print(f"experiment files: {out_dir}/ ({', '.join(p.name for p in files)})")
+    if opts.truth is not None and opts.mock:
+        console.print(f"truth file: {opts.truth}")
+    if opts.plot and files:
+        from rig.commands.plot import plot_experiment  # matplotlib: only with --plot
+
+        png = files[0].with_suffix(".png")
+        plot_experiment(files[0], png)
+        console.print(f"plot: {png}")
+    if failure:
+        console.print(f"[bold red]session aborted[/]: {failure}")
+        return 1
+    if interrupted:
+        console.print("[bold red]session interrupted by the operator[/]: hexapod stopped")
+        return 130
+    return 0

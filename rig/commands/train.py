@@ -23,6 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--val", nargs="*", default=[], help="validation experiments (file stems)")
+    parser.add_argument(
+        "--folds", type=int, default=None, help="k-fold by experiment: K folds (with --fold)"
+    )
+    parser.add_argument(
+        "--fold", type=int, default=None, help="train with fold I (0..K-1) held out for testing"
+    )
     parser.add_argument("--val-every", type=int, default=1, help="validate every N epochs")
     parser.add_argument("--pseudo", action="store_true", help="feed pseudo volumes (volume models)")
     parser.add_argument(
@@ -34,11 +40,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="checkpoint path (best by validation MAE)")
 
 
+def held_out_fold(data: list[str], folds: int | None, fold: int | None) -> tuple[list, list]:
+    """(training files, held-out test files) of fold `fold` of `folds`, by experiment file."""
+    from inference.data import find_experiments, kfold
+    from rig.cli import UsageError
+
+    if (folds is None) != (fold is None):
+        raise UsageError("--folds K and --fold I go together")
+    paths = [str(p) for p in find_experiments(data)]
+    if folds is None:
+        return paths, []
+    try:
+        return kfold(paths, folds, fold)
+    except ValueError as e:
+        raise UsageError(f"--folds {folds} --fold {fold}: {e}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from inference.train import TrainConfig, train
 
+    data, test = held_out_fold(args.data, args.folds, args.fold)
+    if test:
+        print(f"fold {args.fold} of {args.folds}: {len(test)} experiments held out for testing:")
+        for path in test:
+            print(f"  {path}")
     cfg = TrainConfig(
-        data=args.data, model=args.model, out=args.out, p=args.p, f=args.f, epochs=args.epochs,
+        data=data, model=args.model, out=args.out, p=args.p, f=args.f, epochs=args.epochs,
         max_steps=args.max_steps, batch=args.batch, lr=args.lr, seed=args.seed,
         device=args.device, val=args.val, resume=args.resume, pseudo=args.pseudo,
         val_every=args.val_every, cache_dir=args.cache_dir, workers=args.workers,

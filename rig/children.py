@@ -1,0 +1,194 @@
+"""Child processes beside a session: the mock rig (`rig mock`) and the estimator (`rig serve`).
+
+Both go through one helper, `Child`: start the command, wait (bounded) for its JSON ready line
+on stdout (the first stdout line that is a JSON object), keep the last lines of its output for
+the error message, and stop it with a signal at the end (bounded, then SIGKILL).
+
+    MockChild(config, truth).start() -> the mock rig's endpoints (its ready line)
+    EstimatorChild(ckpt, bus_in, bus_out).start() -> the endpoint its estimates are on
+
+A child never outlives its session: the mock rig watches its stdin (the pipe closes when this
+process dies, even by kill -9); the estimator gets SIGTERM from the kernel (Linux
+PR_SET_PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import signal
+import subprocess
+import sys
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from rig.devices import SessionError
+
+
+def parent_death_signal() -> Callable[[], Any] | None:
+    """Linux: a preexec hook that has the child sent SIGTERM when this process dies (even by
+    kill -9). libc is loaded here, in the parent: between fork and exec the hook only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class Child:
+    """A child process that announces itself with one JSON line on stdout."""
+
+    def __init__(
+        self,
+        name: str,
+        cmd: Sequence[str],
+        *,
+        stdin_pipe: bool = False,
+        stop_signal: int = signal.SIGTERM,
+        die_with_parent: bool = False,
+    ):
+        self.name = name
+        self.cmd = list(cmd)
+        self.stdin_pipe = stdin_pipe
+        self.stop_signal = stop_signal
+        self.die_with_parent = die_with_parent
+        self.proc: subprocess.Popen | None = None
+        self.ready: dict | None = None
+        self.lines: deque[str] = deque(maxlen=40)  # the last lines of stdout and stderr
+        self.failures: list[str] = []
+        self._ready = threading.Event()
+        self._bad_ready: str | None = None
+        self._readers: list[threading.Thread] = []
+
+    def start(self, timeout_s: float) -> dict:
+        """Start it and wait up to timeout_s for its ready line; SessionError otherwise."""
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.PIPE if self.stdin_pipe else subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,  # read by a thread: a pipe nobody reads would block the child
+            preexec_fn=parent_death_signal() if self.die_with_parent else None,
+        )
+        for stream, ready in ((self.proc.stdout, True), (self.proc.stderr, False)):
+            t = threading.Thread(
+                target=self._read, args=(stream, ready), name=f"{self.name}-out", daemon=True
+            )
+            t.start()
+            self._readers.append(t)
+        waited = 0.0
+        while not self._ready.wait(0.1):
+            waited += 0.1
+            if self.proc.poll() is not None or waited >= timeout_s:
+                why = (
+                    "exited" if self.proc.poll() is not None else f"no ready line in {timeout_s} s"
+                )
+                for t in self._readers:
+                    t.join(1.0)
+                tail = " | ".join(self.lines) or "(no output)"
+                self.close()
+                raise SessionError(f"{self.name} ({' '.join(self.cmd)}) {why}: {tail}")
+        if self._bad_ready is not None:
+            self.close()
+            raise SessionError(f"{self.name}: its ready line is not JSON: {self._bad_ready!r}")
+        return self.ready
+
+    def _read(self, stream: IO[bytes], ready_line: bool) -> None:
+        for raw in stream:
+            line = raw.decode(errors="replace").rstrip()
+            if ready_line and not self._ready.is_set() and line.startswith("{"):
+                try:
+                    value = json.loads(line)
+                except json.JSONDecodeError:
+                    value = None
+                if isinstance(value, dict):
+                    self.ready = value
+                else:
+                    self._bad_ready = line[:200]
+                self._ready.set()
+                continue
+            self.lines.append(line)
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def close(self, timeout_s: float = 10.0) -> int | None:
+        """Stop it (its stop signal, then SIGKILL after timeout_s); its exit status."""
+        p, self.proc = self.proc, None
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(self.stop_signal)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.failures.append(f"{self.name}: no exit {timeout_s:g} s after its signal")
+                p.kill()
+                p.wait()
+        for t in self._readers:
+            t.join(2.0)
+        for f in (p.stdin, p.stdout, p.stderr):
+            if f is None:
+                continue
+            try:
+                f.close()
+            except OSError as e:  # counted: a pipe that will not close leaks nothing else
+                self.failures.append(f"{self.name}: closing a pipe: {e}")
+        return p.returncode
+
+
+class MockChild(Child):
+    """`python -m rig.cli mock` on ephemeral loopback ports; the ready line gives the endpoints."""
+
+    def __init__(self, config_path: Path | None, truth: Path | None, extra: Sequence[str] = ()):
+        cmd = [sys.executable, "-m", "rig.cli", "mock", "--host", "127.0.0.1",
+               "--hexapod-port", "0", "--no-serial", "--netft-udp-port", "0",
+               "--netft-tcp-port", "0", "--netft-http-port", "0", "--oct-port", "0",
+               "--exit-on-stdin-eof"]  # fmt: skip
+        if config_path is not None:
+            cmd += ["--config", str(config_path)]
+        if truth is not None:
+            cmd += ["--truth", str(truth)]
+        super().__init__("the mock rig", [*cmd, *extra], stdin_pipe=True)
+
+    def start(self, timeout_s: float = 30.0) -> dict:
+        return super().start(timeout_s)
+
+
+class EstimatorChild(Child):
+    """`python -m rig.cli serve` beside the session: volumes from `bus_in`, estimates on its own
+    endpoint (`bus_out`; port 0 binds an ephemeral one, named in its ready line).
+
+    Its own process, so the estimator's compute never takes the GIL from the receive threads
+    that carry the measured-force stop. SIGINT stops it (it prints its final stats, exit 0).
+    """
+
+    def __init__(
+        self,
+        checkpoint: Path,
+        bus_in: str,
+        bus_out: str,
+        config_path: Path | None = None,
+        device: str = "cpu",
+    ):
+        cmd = [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(checkpoint),
+               "--bus-in", bus_in, "--bus-out", bus_out, "--device", device]  # fmt: skip
+        if config_path is not None:
+            cmd += ["--config", str(config_path)]
+        super().__init__("the estimator", cmd, stop_signal=signal.SIGINT, die_with_parent=True)
+        self.endpoint: str | None = None
+
+    def start(self, timeout_s: float = 60.0) -> str:
+        """Start it and wait for its ready line; returns the endpoint it publishes on."""
+        ready = super().start(timeout_s)
+        endpoint = ready.get("estimate_endpoint")
+        if not isinstance(endpoint, str):
+            self.close()
+            raise SessionError(f"the estimator's ready line names no estimate_endpoint: {ready}")
+        self.endpoint = endpoint
+        return endpoint

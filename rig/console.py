@@ -1,0 +1,142 @@
+"""What the operator sees and answers at the terminal: progress bars, the summary, the prompt.
+
+Progress(console, plan, limit_n)        a rich bar per experiment, live rates and force
+summary_table(results)                  the session summary (rich Table)
+report_limit(console, results, ...)     which stops happened, or that the limit was not reached
+report_failures(console, failures)      what failed without stopping anything (counted)
+terminal_operator(quiet)                the `decide(trip)` of a terminal: asks, y -> user name
+named_operator(name)                    the `decide(trip)` that clears on behalf of `name`
+"""
+
+from __future__ import annotations
+
+import getpass
+import sys
+from collections.abc import Callable, Sequence
+
+from rich.console import Console
+from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
+from rich.progress import Progress as _RichProgress
+from rich.table import Table
+
+from rig import safety
+from rig.plan import ExperimentPlan
+from rig.procedure import ExperimentResult
+
+Decide = Callable[[safety.Trip], "str | None"]
+
+
+class Progress:
+    """A rich progress bar for one experiment with live rates and force."""
+
+    def __init__(self, console: Console, plan: ExperimentPlan, limit_n: float):
+        self._p = _RichProgress(
+            TextColumn(f"exp {plan.index:03d}"),
+            BarColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[live]}"),
+            console=console,
+            transient=False,
+        )
+        self._limit = limit_n
+        self._task = self._p.add_task("", total=plan.duration_s, live="")
+        self._p.start()
+
+    def __call__(self, elapsed_s: float, total_s: float, live: dict) -> None:
+        text = (
+            f"{live['volumes_per_s']:5.1f} vol/s  {live['wrench_per_s']:5.0f} wrench/s  "
+            f"F {live['force_n']:.3f} N (peak {live['peak_n']:.3f} / limit {self._limit:g})"
+        )
+        self._p.update(self._task, completed=min(elapsed_s, total_s), live=text)
+
+    def close(self) -> None:
+        self._p.stop()
+
+
+def summary_table(results: Sequence[ExperimentResult], limit_n: float | None = None) -> Table:
+    t = Table(title="session summary")
+    estimated = any(r.estimates for r in results)
+    cols = ("exp", "file", "volumes", "wrench", *(("estimates",) if estimated else ()), "drops",
+            "gaps", "peak N", "status")  # fmt: skip
+    for col in cols:
+        t.add_column(col, justify="right" if col not in ("file", "status") else "left")
+    for r in results:
+        style = (
+            "red"
+            if r.status.startswith("aborted")
+            else ("yellow" if r.status.startswith("stopped") else None)
+        )
+        t.add_row(
+            f"{r.index:03d}",
+            r.path.name if r.path else "-",
+            str(r.volumes),
+            str(r.wrenches),
+            *((str(r.estimates),) if estimated else ()),
+            str(r.drops),
+            str(r.gaps),
+            f"{r.peak_n:.3f}",
+            r.status,
+            style=style,
+        )
+    return t
+
+
+def report_limit(
+    console: Console, results: Sequence[ExperimentResult], limit: float, sensor: bool = True
+) -> None:
+    for r in results:
+        if r.trip is not None and r.trip.cause in safety.ESTIMATE_CAUSES:
+            console.print(
+                f"estimate-based stop in experiment {r.index:03d}: {r.trip.cause}: "
+                f"{r.trip.detail}; #24 sent, trajectory aborted, event and status recorded",
+                markup=False,
+            )
+    stops = [r for r in results if r.status == f"stopped: {safety.FORCE_LIMIT}"]
+    if not sensor:
+        console.print("no force sensor: the session was protected by the estimator alone")
+    elif stops:
+        for r in stops:
+            detail = r.trip.detail if r.trip else ""
+            console.print(
+                f"force-limit stop in experiment {r.index:03d}: {detail}; #24 sent, "
+                "trajectory aborted, event and status recorded",
+                markup=False,
+            )
+    elif results:
+        peak = max(r.peak_n for r in results)
+        console.print(f"the force limit ({limit:g} N) was not reached (peak {peak:.3f} N)")
+
+
+def report_failures(console: Console, failures: Sequence[str], shown: int = 5) -> None:
+    """Failures that did not stop the session (a bus event not published, a close that failed):
+    counted, and the first few named."""
+    if not failures:
+        return
+    console.print(f"failures that did not stop the session: {len(failures)}", markup=False)
+    for line in failures[:shown]:
+        console.print(f"  {line}", markup=False)
+    if len(failures) > shown:
+        console.print(f"  ... and {len(failures) - shown} more", markup=False)
+
+
+def named_operator(name: str) -> Decide:
+    """Clears every stop on behalf of `name` (unattended scripted runs, the mock operator)."""
+    return lambda trip: name
+
+
+def never_clear(trip: safety.Trip) -> str | None:
+    """No operator: the latch stays set and the session ends where it stopped."""
+    return None
+
+
+def terminal_operator(quiet: bool = False) -> Decide:
+    """At a terminal, asks whether to clear the latch; the answer "y" clears it as the logged-in
+    user. Without a terminal (or quiet) nobody is asked and the latch stays set."""
+
+    def decide(trip: safety.Trip) -> str | None:
+        if quiet or not sys.stdin.isatty():
+            return None
+        answer = input("Latch set. Clear it, retract and go on? [y/N] ").strip().lower()
+        return getpass.getuser() if answer in ("y", "yes") else None
+
+    return decide

@@ -1,0 +1,500 @@
+"""The experiment procedure: reference, approach, tare, contact search, one experiment, retract.
+
+    proc = Procedure(cfg, devices, safety, fanout, out_dir, session_id)
+    proc.prepare()                                    # reference, servo, the expected surface
+    result = proc.run_experiment(plan, progress)      # one recorded experiment, to its file
+    go_on = proc.after(decide)                        # retract, or the operator's call on a trip
+
+`decide(trip) -> operator name | None` is the operator: None leaves the latch set (the session
+ends, the hexapod stays where it stopped); a name clears it, and the tip backs out. The terminal
+prompt (rig.console.terminal_operator) is one such callable, the mock operator another.
+
+Statuses: "complete", "stopped: <cause>" (a trip; a stall that does not end within a second is a
+lost device: "aborted: ... lost"), "aborted: <reason>" (a device failure, a write error). A
+failure that ends the session is kept in `failure`, Ctrl-C in `interrupted`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.hexapod.client import GcsError, HexapodConnectionLost
+from recorder.recorder import Recorder
+from recorder.transform import pi_rotation
+from recorder.writer import ExperimentWriter, check_free_space, expected_bytes
+from rig import safety
+from rig import trajectory as tr
+from rig.config import Config
+from rig.devices import DeviceLost, RigDevices, SessionError
+from rig.fanout import StreamFanout
+from rig.plan import ExperimentPlan
+from rig.protection import SafetyPath
+
+Decide = Callable[[safety.Trip], "str | None"]
+Progress = Callable[[float, float, dict], Any]
+
+
+@dataclass
+class ExperimentResult:
+    index: int
+    path: Path | None
+    status: str
+    volumes: int = 0
+    wrenches: int = 0
+    poses: int = 0
+    estimates: int = 0
+    drops: int = 0
+    gaps: int = 0
+    peak_n: float = 0.0
+    duration_s: float = 0.0
+    plan: ExperimentPlan | None = None
+    trip: safety.Trip | None = None
+    counters: dict = field(default_factory=dict)
+
+
+class Tripped(Exception):
+    """The latch was set while the procedure was preparing a move."""
+
+
+def rotation(u: float, v: float, w: float) -> np.ndarray:
+    """PI's platform rotation R = Rx(U)·Ry(V)·Rz(W), degrees."""
+    return pi_rotation((u, v, w))
+
+
+class ToolGeometry:
+    """Where the needle tip is for a platform pose, and the pose that puts it somewhere."""
+
+    def __init__(self, tool: Mapping[str, Any]):
+        axis = np.asarray(tool["needle_axis"], float)
+        self.axis = axis / np.linalg.norm(axis)
+        self.sensor_offset = np.asarray(tool["sensor_offset_mm"], float)
+        self.tip_platform = self.sensor_offset + float(tool["needle_length_mm"]) * self.axis
+
+    def needle_world(self, orientation: Sequence[float]) -> np.ndarray:
+        return rotation(*orientation) @ self.axis
+
+    def tip(self, pose: Sequence[float]) -> np.ndarray:
+        p = np.asarray(pose, float)
+        return p[:3] + rotation(*p[3:]) @ self.tip_platform
+
+    def pose_for_tip(self, tip_world: Sequence[float], orientation: Sequence[float]) -> np.ndarray:
+        xyz = np.asarray(tip_world, float) - rotation(*orientation) @ self.tip_platform
+        return np.concatenate([xyz, np.asarray(orientation, float)])
+
+
+def check_space(cfg: Config, out_dir: Path, plan: ExperimentPlan, has_sensor: bool) -> None:
+    """SessionError (naming the folder, free and needed bytes) when the experiment's file would
+    not fit in out_dir."""
+    need = expected_bytes(
+        plan.duration_s, tuple(cfg["oct"]["shape"]), cfg["oct"]["rate_hz"],
+        cfg["ftsensor"]["rate_hz"] if has_sensor else 0.0, cfg["hexapod"]["pose_rate_hz"],
+    )  # fmt: skip
+    try:
+        check_free_space(out_dir, need, f"experiment {plan.index} ({plan.duration_s:g} s)")
+    except OSError as e:
+        raise SessionError(str(e)) from None
+
+
+def describe(plan: ExperimentPlan) -> str:
+    o = ", ".join(f"{x:+.1f}" for x in plan.orientation_deg)
+    r = ", ".join(f"{x:+.2f}" for x in plan.roi_offset_mm)
+    if plan.kind == "sine":
+        m = f"sine to {plan.depth_mm:.2f} mm at {plan.frequency_hz:.2f} Hz"
+    else:
+        m = f"spline to {plan.depth_mm:.2f} mm, knots every {plan.knot_s:g} s"
+    return f"{m}, {plan.duration_s:g} s; tool UVW ({o}) deg; ROI offset ({r}) mm"
+
+
+class Procedure:
+    """The paper's protocol on one rig, step by step; every step checks the latch first."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        devices: RigDevices,
+        safety_path: SafetyPath,
+        fanout: StreamFanout,
+        out_dir: Path,
+        session_id: str,
+        *,
+        software_version: str = "0",
+        estimator_info: dict | None = None,
+        say: Callable[[str], Any] | None = None,
+        on_experiment_start: Callable[[ExperimentPlan], Any] | None = None,
+    ):
+        self.cfg = cfg
+        self.devices = devices
+        self.hexapod = devices.hexapod
+        self.safety = safety_path
+        self.latch = safety_path.latch
+        self.fanout = fanout
+        self.out_dir = Path(out_dir)
+        self.session_id = session_id
+        self.software_version = software_version
+        self.estimator_info = estimator_info if estimator_info is not None else {}
+        self.say = say or (lambda text: None)
+        self.on_experiment_start = on_experiment_start
+        self.has_sensor = devices.sensor is not None
+        self.geometry = ToolGeometry(cfg["tool"])
+        self.reference_tip: np.ndarray | None = None
+        self.failure: str | None = None  # the device failure that ended the session
+        self.interrupted = False
+        self._surface_found = False
+
+    # ------------------------------------------------------------------ motion helpers
+    def check_latch(self, what: str) -> None:
+        if self.latch.is_set():
+            raise Tripped(what)
+
+    def move_and_wait(self, pose: Sequence[float], timeout_s: float = 60.0) -> None:
+        self.check_latch("move")
+        self.hexapod.move(list(map(float, pose)))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.check_latch("move")
+            if all(self.hexapod.on_target().values()):
+                return
+            if time.monotonic() > deadline:
+                raise SessionError(f"hexapod did not reach {list(pose)} within {timeout_s} s")
+            time.sleep(0.01)
+
+    def _full_speed_unless_tripped(self) -> None:
+        if not self.latch.is_set():
+            self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
+
+    # ------------------------------------------------------------------ steps
+    def prepare(self) -> None:
+        """Reference, servo, full speed; the expected contact point (untilted)."""
+        hx, cfg = self.hexapod, self.cfg
+        self.say("hexapod: referencing")
+        hx.servo(True)
+        hx.reference(cfg["hexapod"]["reference_timeout_s"])
+        hx.set_velocity(cfg["hexapod"]["max_velocity"])
+        s = cfg["session"]
+        start = np.zeros(6)
+        start[2] = s["surface_z_mm"]
+        self.reference_tip = self.geometry.tip(start)
+        self.say(f"hexapod: moving {s['approach_height_mm']} mm above the expected surface")
+
+    def pose_above(self, plan: ExperimentPlan) -> np.ndarray:
+        """approach_height_mm above the surface, at the plan's orientation and ROI offset."""
+        target = self.reference_tip.copy()
+        target[0] += plan.roi_offset_mm[0]
+        target[1] += plan.roi_offset_mm[1]
+        up = -self.geometry.needle_world(plan.orientation_deg)
+        target += self.cfg["session"]["approach_height_mm"] * up
+        return self.geometry.pose_for_tip(target, plan.orientation_deg)
+
+    def tare(self, pose: Sequence[float]) -> np.ndarray | None:
+        """Bias out of contact: mean raw SI wrench minus the tool gravity at this pose."""
+        if not self.has_sensor:
+            return None
+        ft = self.cfg["ftsensor"]
+        n = int(ft["bias_samples"])
+        raw = self.fanout.collect_raw(n, max(2.0, 3 * n / ft["rate_hz"]))
+        if raw is None:
+            raise DeviceLost(f"force sensor: fewer than {n} records for the tare")
+        chain = self.safety.chain
+        bias = chain.set_tare(raw, tuple(pose[3:6]))
+        chain.set_pose(pose)
+        return bias
+
+    def find_contact(self, above: np.ndarray, orientation: Sequence[float]) -> np.ndarray:
+        """Slow approach along the needle until the tip force passes the contact threshold."""
+        s = self.cfg["session"]
+        hx = self.hexapod
+        direction = self.geometry.needle_world(orientation)
+        if not self.has_sensor:
+            return self._contact_at_surface(above, direction)
+        end = above.copy()
+        end[:3] += s["max_approach_mm"] * direction
+        recent = self.fanout.recent_tips
+        recent.clear()
+        hx.set_velocity(s["approach_speed"])
+        try:
+            self.check_latch("approach")
+            hx.move(list(map(float, end)))
+            t_end = time.monotonic() + s["max_approach_mm"] / s["approach_speed"] + 5.0
+            threshold = s["contact_threshold_n"]
+            while True:
+                self.check_latch("approach")
+                window = list(recent)
+                if len(window) >= recent.maxlen:
+                    if float(np.linalg.norm(np.mean(window, axis=0))) > threshold:
+                        hx.halt()
+                        break
+                if time.monotonic() > t_end or (
+                    not hx.is_moving() and time.monotonic() > t_end - 5.0
+                ):
+                    raise SessionError(
+                        f"no contact within session.max_approach_mm = {s['max_approach_mm']} mm "
+                        f"(tip force stayed below session.contact_threshold_n = {threshold} N)"
+                    )
+                time.sleep(0.002)
+            deadline = time.monotonic() + 5.0
+            while hx.is_moving() and time.monotonic() < deadline:
+                time.sleep(0.005)
+            contact = np.asarray(tuple(hx.position()), float)
+        finally:
+            self._full_speed_unless_tripped()
+        return contact
+
+    def _contact_at_surface(self, above: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """No sensor, no search by force: the tip goes, slowly, to the configured surface."""
+        s = self.cfg["session"]
+        contact = above.copy()
+        contact[:3] += s["approach_height_mm"] * direction
+        self.hexapod.set_velocity(s["approach_speed"])
+        try:
+            self.move_and_wait(contact, s["approach_height_mm"] / s["approach_speed"] + 10.0)
+        finally:
+            self._full_speed_unless_tripped()
+        self.fanout.publish_event(
+            "contact",
+            f"no force sensor: contact taken at session.surface_z_mm = {s['surface_z_mm']:g} mm",
+        )
+        return np.asarray(tuple(self.hexapod.position()), float)
+
+    def trajectory(self, plan: ExperimentPlan, start: np.ndarray) -> tr.Trajectory:
+        """The plan's motion from the contact pose, validated against the hexapod's limits."""
+        cfg = self.cfg
+        rate = cfg["hexapod"]["command_rate_hz"]
+        axis = self.geometry.needle_world(plan.orientation_deg)
+        if plan.kind == "sine":
+            traj = tr.sine(
+                start, axis, amplitude_mm=plan.amplitude_mm, freq_hz=plan.frequency_hz,
+                duration_s=plan.duration_s, rate_hz=rate, offset_mm=plan.offset_mm,
+                phase_rad=plan.phase_rad,
+            )  # fmt: skip
+        else:
+            traj = tr.spline(
+                start, axis, d0_mm=0.0, dmax_mm=plan.depth_mm, knot_s=plan.knot_s,
+                duration_s=plan.duration_s, rate_hz=rate, seed=plan.spline_seed,
+            )  # fmt: skip
+        lo, hi = self.hexapod.limits()
+        tr.validate(traj, tr.Limits.from_config(cfg["hexapod"]).intersect(lo, hi))
+        return traj
+
+    def check_space(self, plan: ExperimentPlan) -> None:
+        """Refuse an experiment whose file would not fit on the disk (before it moves)."""
+        try:
+            check_space(self.cfg, self.out_dir, plan, self.has_sensor)
+        except SessionError as e:
+            self.failure = str(e)
+            raise
+
+    # ------------------------------------------------------------------ one experiment
+    def _open_recorder(self, plan: ExperimentPlan, path: Path, meta: dict) -> Recorder:
+        cfg, r = self.cfg, self.cfg["recorder"]
+        writer = ExperimentWriter(
+            path,
+            session_id=self.session_id,
+            experiment_index=plan.index,
+            rig_config_text=cfg.text,
+            trajectory_json=json.dumps(meta),
+            software_version=self.software_version,
+            compression=r["compression"],
+            flush_interval_s=r["flush_interval_s"],
+            volume_shape=tuple(cfg["oct"]["shape"]),
+            created_utc=_dt.datetime.now(_dt.UTC).isoformat(),
+            estimator_json=self.estimator_info or None,
+        )
+        return Recorder(
+            writer,
+            wrench_period_ns=1e9 / cfg["ftsensor"]["rate_hz"],
+            queue_size=r["queue_size"],
+            on_error=lambda e: self.latch.trip("write error", str(e)),  # a full disk stops motion
+        )
+
+    def run_experiment(self, plan: ExperimentPlan, progress: Progress | None = None):
+        """Approach, tare, find contact, record the trajectory; the result has the status."""
+        cfg = self.cfg
+        self.check_space(plan)
+        above = self.pose_above(plan)
+        self.hexapod.set_velocity(cfg["hexapod"]["max_velocity"])
+        self.move_and_wait(above)
+        self.tare(above)
+        contact = self.find_contact(above, plan.orientation_deg)
+        if not self._surface_found:  # later approaches start just above the real surface
+            self.reference_tip[2] = self.geometry.tip(contact)[2]
+            self._surface_found = True
+        traj = self.trajectory(plan, contact)
+        path = self.out_dir / f"exp-{plan.index:03d}.h5"
+        meta = {
+            "plan": plan.to_dict(),
+            "contact_pose": contact.tolist(),
+            "contact": "force threshold" if self.has_sensor else "configured surface (no sensor)",
+            **json.loads(traj.to_json()),
+        }
+        rec = self._open_recorder(plan, path, meta)
+        rec.start()
+        if self.safety.monitor is not None:
+            self.safety.monitor.reset_peak()
+        self.fanout.recorder = rec
+        result = ExperimentResult(plan.index, path, "recording", plan=plan)
+        rec.put_event(time.monotonic_ns(), "start", f"experiment {plan.index}: {plan.kind}")
+        self.fanout.publish_event("start", f"experiment {plan.index} -> {path}")
+        if self.on_experiment_start is not None:
+            self.on_experiment_start(plan)
+        # VLS just above the trajectory's own peak speed: the controller then follows the
+        # streamed targets smoothly instead of dashing to each one and waiting
+        speed = np.abs(np.diff(traj.poses, axis=0)).max(initial=0.0) * traj.rate_hz
+        self.hexapod.set_velocity(
+            float(min(cfg["hexapod"]["max_velocity"], max(0.1, 1.25 * speed)))
+        )
+        executor = tr.Executor(
+            self.hexapod, traj, cfg["hexapod"]["command_rate_hz"], cfg["hexapod"]["pose_rate_hz"],
+            stop=self.latch, approach=False,
+        )  # fmt: skip
+        box: dict[str, Any] = {}
+        worker = threading.Thread(
+            target=lambda: box.setdefault("trace", executor.run()), name="executor", daemon=True
+        )
+        t0 = time.monotonic()
+        worker.start()
+        try:
+            while worker.is_alive():
+                worker.join(0.1)
+                if progress is not None:
+                    progress(time.monotonic() - t0, plan.duration_s, self.live())
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self.latch.trip(safety.OPERATOR, "Ctrl-C")
+            worker.join(5.0)
+        trace = box.get("trace")
+        result.duration_s = time.monotonic() - t0
+        status = "complete"
+        if trace is not None and trace.error is not None:
+            status = self.device_failure(trace.error)
+        elif self.latch.is_set():
+            self._stop_again()  # a MOV may have raced the trip
+            self.safety.settle()
+            status = self.stopped_status()
+        if rec.write_error is not None:  # the disk failed; the recorder's trip stopped the motion
+            status = f"aborted: write error: {rec.write_error}"
+        self.finish(result, status)
+        if rec.write_error is not None:  # (also when it failed only while closing)
+            result.status = rec.writer.status
+            self.failure = f"write error on {path}: motion stopped; {rec.writer.outcome}"
+        return result
+
+    def _stop_again(self) -> None:
+        try:
+            self.hexapod.stop_now()
+        except Exception as e:  # the trip's own #24 went out (or its failure is in the latch)
+            self.devices.failures.append(f"hexapod repeated #24: {type(e).__name__}: {e}")
+            self.say(f"hexapod: the repeated #24 after the stop failed ({e})")
+
+    def device_failure(self, error: BaseException) -> str:
+        if isinstance(error, HexapodConnectionLost | ConnectionError | OSError):
+            reason = f"hexapod connection lost: {error}"
+            self.latch.trip(safety.HEXAPOD_ERROR, reason)
+            self.failure = reason
+            return f"aborted: {reason}"
+        if isinstance(error, GcsError):
+            self.latch.trip(safety.HEXAPOD_ERROR, str(error))
+            return f"stopped: {safety.HEXAPOD_ERROR} ({error})"
+        reason = f"{type(error).__name__}: {error}"
+        self.latch.trip(safety.HEXAPOD_ERROR, reason)
+        self.failure = reason
+        return f"aborted: {reason}"
+
+    def stopped_status(self, lost_after_s: float = 1.0) -> str:
+        """The status for the trip that is set; a stall that does not end within `lost_after_s`
+        is a lost device."""
+        trip = self.latch.tripped
+        if trip is None:
+            return "complete"
+        if trip.cause in (safety.STALE_WRENCH, safety.STALE_VOLUME):
+            wrench = trip.cause == safety.STALE_WRENCH
+            rate = self.fanout.wrench_rate if wrench else self.fanout.volume_rate
+            before = rate.count
+            time.sleep(lost_after_s)
+            if rate.count == before:
+                dev = "force sensor" if wrench else "OCT"
+                reason = f"{dev} lost ({trip.detail}, nothing for {lost_after_s:g} s after)"
+                self.failure = reason
+                return f"aborted: {reason}"
+        return f"stopped: {trip.cause}"
+
+    def live(self) -> dict[str, float]:
+        return self.fanout.live(self.safety.peak_n)
+
+    def finish(self, result: ExperimentResult, status: str) -> None:
+        """Close the open experiment's file with `status`; the result gets its counts."""
+        rec, self.fanout.recorder = self.fanout.recorder, None
+        result.status = status
+        result.trip = self.latch.tripped
+        result.peak_n = self.safety.peak_n
+        if rec is None:
+            return
+        rec.put_event(time.monotonic_ns(), "devices", json.dumps(self.devices.counters()))
+        counters = rec.close(status)
+        result.counters = counters
+        result.volumes = int(counters["volume"]["written"])
+        result.wrenches = int(counters["wrench"]["written"])
+        result.poses = int(counters["pose"]["written"])
+        result.estimates = int(counters.get("estimate", {}).get("written", 0))
+        result.drops = sum(int(counters[s]["dropped"]) for s in ("volume", "wrench", "pose"))
+        result.gaps = sum(int(counters[s]["gaps"]) for s in ("volume", "wrench"))
+
+    @property
+    def recording(self) -> bool:
+        return self.fanout.recorder is not None
+
+    # ------------------------------------------------------------------ after an experiment
+    def retract(self) -> None:
+        """Back out along the needle (only when the latch is clear)."""
+        if self.latch.is_set():
+            return
+        self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
+        pos = np.asarray(tuple(self.hexapod.position()), float)
+        up = -self.geometry.needle_world(pos[3:])
+        pos[:3] += self.cfg["session"]["retract_mm"] * up
+        with self.safety.estimate_limits_resting():
+            self.move_and_wait(pos)
+
+    def handle_trip(self, decide: Decide) -> bool:
+        """After a stop: True to go on (the operator cleared the latch), False to end."""
+        trip = self.latch.tripped
+        self.say(f"[bold red]STOP[/]: {trip.cause}: {trip.detail}")
+        if self.failure or self.interrupted:
+            return False
+        operator = decide(trip)
+        if operator is None:
+            self.say("The stop latch stays set: the hexapod stays where it stopped.")
+            return False
+        with self.safety.estimate_limits_resting():
+            self.latch.clear(operator)
+            self.say(f"latch cleared by {operator}; retracting")
+            # the clear acknowledges the controller's error 10 of our own #24s (trip and repeat):
+            # read it here, so no later command of the retraction reports it as a new fault
+            code = self.hexapod.error()
+            if code not in (0, 10):
+                raise SessionError(f"hexapod: error {code} pending after the stop; not retracting")
+            self.retract()
+        return True
+
+    def after(self, decide: Decide) -> bool:
+        """After an experiment: retract (latch clear) or ask `decide` (latch set). A trip while
+        backing out (a dead estimator's stream stays stale) leaves the latch set and ends the
+        session stopped, not aborted. True to go on with the next experiment."""
+        try:
+            if self.latch.is_set():
+                return self.handle_trip(decide)
+            self.retract()
+            return True
+        except Tripped:
+            trip = self.latch.tripped
+            self.say(f"[bold red]STOP[/] while retracting: {trip.cause}: {trip.detail}; "
+                     "the latch stays set")  # fmt: skip
+            return False
