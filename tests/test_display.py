@@ -26,7 +26,8 @@ from websockets.sync.client import connect as ws_connect
 
 from rig import bus
 from rig.bus import Message, Publisher
-from rig.display import DisplayServer, DisplayState, render_text
+from rig.display import DisplayServer, DisplayState
+from rig.display_tui import render_text
 
 CHROMIUM = "/usr/bin/chromium"
 CAUSE = "force_limit: tip force 1.62 N > 1.50 N (ft_sequence 4711)"

@@ -67,7 +67,7 @@ def test_importing_a_codec_loads_no_client_transport_or_thread(codec, allowed):
     package = codec.rsplit(".", 1)[0]
     # the codec, its package and drivers itself, and what the codec is allowed to need: nothing
     # else of ours
-    assert set(got["ours"]) == {"drivers", package, codec, *allowed}, got["ours"]
+    assert set(got["ours"]) == {"drivers", "drivers.lazy", package, codec, *allowed}, got["ours"]
     assert not set(got["ours"]) & set(NOT_BEHIND_A_CODEC)
     # threading was not loaded by the codec's import (what the stdlib loaded earlier is theirs)
     assert "threading" not in got["added"], got["added"]

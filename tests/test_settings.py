@@ -13,14 +13,14 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from rig import cli, config, settings
+from rig import cli, config, settings, settings_export
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_the_committed_default_file_is_what_the_declarations_generate():
     committed = (ROOT / "rig" / "default.toml").read_text(encoding="utf-8")
-    assert committed == settings.default_toml(), (
+    assert committed == settings_export.default_toml(), (
         "rig/default.toml differs from rig/settings.py: run `rig config --write-default`"
     )
     assert tomllib.loads(committed) == settings.defaults() == config.default_dict()
@@ -70,7 +70,7 @@ def test_sections_are_typed_frozen_objects_that_read_as_mappings():
 
 @pytest.fixture(scope="module")
 def validator() -> jsonschema.Draft202012Validator:
-    schema = settings.json_schema()
+    schema = settings_export.json_schema()
     jsonschema.Draft202012Validator.check_schema(schema)
     return jsonschema.Draft202012Validator(schema)
 
@@ -105,7 +105,7 @@ def test_schema_ranges_are_the_validators_ranges(validator):
     """For each bounded number: just inside passes both, just outside fails both."""
     checked = 0
     for k in settings.keys():
-        entry = settings.json_schema()["properties"][k.section]["properties"][k.name]
+        entry = settings_export.json_schema()["properties"][k.section]["properties"][k.name]
         if entry["type"] not in ("number", "integer") or "maximum" not in entry:
             continue
         hi = entry["maximum"]
@@ -121,7 +121,7 @@ def test_schema_ranges_are_the_validators_ranges(validator):
 
 
 def test_the_schema_describes_each_key_with_its_unit_and_default():
-    props = settings.json_schema()["properties"]
+    props = settings_export.json_schema()["properties"]
     assert props["hexapod"]["additionalProperties"] is False
     v = props["hexapod"]["properties"]["max_velocity"]
     assert v["default"] == 10.0 and v["maximum"] == 50 and v["exclusiveMinimum"] == 0
@@ -136,7 +136,7 @@ def test_the_schema_describes_each_key_with_its_unit_and_default():
 
 def test_rig_config_schema_prints_the_schema(capsys):
     assert cli.main(["config", "--schema"]) == 0
-    assert json.loads(capsys.readouterr().out) == settings.json_schema()
+    assert json.loads(capsys.readouterr().out) == settings_export.json_schema()
 
 
 def test_rig_config_show_round_trips_a_user_file(tmp_path, capsys):
@@ -161,7 +161,7 @@ def test_rig_config_show_refuses_a_bad_file_with_exit_2(tmp_path, capsys):
 def test_rig_config_write_default_writes_the_generated_file(tmp_path):
     out = tmp_path / "default.toml"
     assert cli.main(["config", "--write-default", str(out)]) == 0
-    assert out.read_text(encoding="utf-8") == settings.default_toml()
+    assert out.read_text(encoding="utf-8") == settings_export.default_toml()
 
 
 # --- every key is read by the part it configures ---------------------------------------------

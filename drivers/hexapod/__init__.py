@@ -6,7 +6,7 @@ in) loads the codec alone: no transport, client, driver or thread.
 
 from __future__ import annotations
 
-import importlib
+from drivers.lazy import lazy_names
 
 _NAMES = {
     "AXES": "codec",
@@ -29,14 +29,4 @@ _NAMES = {
 __all__ = sorted(_NAMES)
 
 
-def __getattr__(name: str):
-    module = _NAMES.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_NAMES})
+__getattr__, __dir__ = lazy_names(__name__, _NAMES)

@@ -8,9 +8,10 @@ loads the codec alone: no grabber, socket or thread.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
+
+from drivers.lazy import lazy_names
 
 if TYPE_CHECKING:
     from drivers.oct.grabber import FrameGrabber
@@ -28,17 +29,7 @@ _NAMES = {
 __all__ = sorted([*_NAMES, "from_config"])
 
 
-def __getattr__(name: str):
-    module = _NAMES.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_NAMES})
+__getattr__, __dir__ = lazy_names(__name__, _NAMES)
 
 
 def from_config(section: Mapping) -> FrameGrabber:

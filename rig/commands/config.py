@@ -32,13 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig import settings
+    from rig import settings_export
     from rig.cli import UsageError
 
     if args.config is not None and not args.show:
         raise UsageError("--config goes with --show")
     if args.schema:
-        sys.stdout.write(settings.json_schema_text())
+        sys.stdout.write(settings_export.json_schema_text())
         return 0
     if args.show:
         from rig.config import load
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(load(args.config).text)
         return 0
     path = Path(args.write_default) if args.write_default else default_path()
-    path.write_text(settings.default_toml(), encoding="utf-8")
+    path.write_text(settings_export.default_toml(), encoding="utf-8")
     print(f"rig config: wrote {path}", file=sys.stderr)
     return 0
 

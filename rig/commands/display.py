@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         "predict_limit_n": args.predict_limit or cfg.safety.predict_limit_n,
     }
     if args.tui:
-        from rig.display import run_tui
+        from rig.display_tui import run_tui
 
         run_tui(
             bus,
