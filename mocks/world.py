@@ -190,7 +190,7 @@ class World:
         self.pose_at = pose_at
         self.truth = truth
         self.rng = np.random.default_rng(seed)
-        self.rate_hz = float(rate_hz or mock.get("world_rate_hz", 1000.0))
+        self.rate_hz = float(rate_hz or mock["world_rate_hz"])
         if self.rate_hz < 1000.0:
             raise ValueError(f"World rate_hz = {self.rate_hz}: must be >= 1000 (truth at >= 1 kHz)")
         self.dt_ns = int(round(1e9 / self.rate_hz))
@@ -201,7 +201,7 @@ class World:
         self.normal = rotation(tilt[0], tilt[1], 0.0) @ np.array([0.0, 0.0, 1.0])
         self.surface_point = self.tool.tip_position(np.array([0, 0, self.surface_z_mm, 0, 0, 0.0]))
         self.roi_offset_mm = np.zeros(2)
-        self.drift_n = float(mock.get("netft_drift_n", 0.0))
+        self.drift_n = float(mock["netft_drift_n"])
         amp = self.drift_n * np.array([1, 1, 1, 0.02, 0.02, 0.02])  # N, and N*m over a 20 mm arm
         self._drift_amp = amp * self.rng.uniform(0.5, 1.0, 6)
         self._drift_w = 2 * np.pi / self.rng.uniform(120.0, 600.0, 6)

@@ -169,7 +169,7 @@ class TipTransform(ToolTransform):
         if not norm > 0:
             raise ValueError(f"tool.needle_axis = {list(axis)}: must be a non-zero vector")
         z = axis / norm
-        r_ps = pi_rotation(tool.get("sensor_rotation_deg", (0.0, 0.0, 0.0)))
+        r_ps = pi_rotation(tool["sensor_rotation_deg"])
         ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         x = ref - (ref @ z) * z
         x /= np.linalg.norm(x)
@@ -205,9 +205,9 @@ class ForceChain:
     @classmethod
     def from_tool(cls, tool: Mapping) -> ForceChain:
         g = GravityCompensation(
-            float(tool.get("mass_kg", 0.0)),
-            np.asarray(tool.get("com_mm", (0.0, 0.0, 0.0)), float) * 1e-3,
-            pi_rotation(tool.get("sensor_rotation_deg", (0.0, 0.0, 0.0))),
+            float(tool["mass_kg"]),
+            np.asarray(tool["com_mm"], float) * 1e-3,
+            pi_rotation(tool["sensor_rotation_deg"]),
         )
         return cls(TipTransform.from_tool(tool), g)
 

@@ -1,4 +1,5 @@
-"""Child processes beside a session: the mock rig (`rig mock`) and the estimator (`rig serve`).
+"""Child processes beside a session: the mock rig (`rig mock`), the estimator (`rig serve`) and
+the LSL bridge (`rig lsl`, rig session --lsl).
 
 Both go through one helper, `Child`: start the command, wait (bounded) for its JSON ready line
 on stdout (the first stdout line that is a JSON object), keep the last lines of its output for
@@ -6,9 +7,10 @@ the error message, and stop it with a signal at the end (bounded, then SIGKILL).
 
     MockChild(config, truth).start() -> the mock rig's endpoints (its ready line)
     EstimatorChild(ckpt, bus_in, bus_out).start() -> the endpoint its estimates are on
+    LslChild(bus, estimates, session_id, devices).start() -> its ready line (streams)
 
 A child never outlives its session: the mock rig watches its stdin (the pipe closes when this
-process dies, even by kill -9); the estimator gets SIGTERM from the kernel (Linux
+process dies, even by kill -9); the estimator and the LSL bridge get SIGTERM from the kernel (Linux
 PR_SET_PDEATHSIG).
 """
 
@@ -192,3 +194,57 @@ class EstimatorChild(Child):
             raise SessionError(f"the estimator's ready line names no estimate_endpoint: {ready}")
         self.endpoint = endpoint
         return endpoint
+
+
+class LslChild(Child):
+    """`python -m rig.cli lsl` beside the session (rig session --lsl): the session's bus and the
+    estimates as LSL outlets, the devices' identities (`devices`: "SECTION.FIELD" -> value) in
+    every stream's description. Not on the safety path: the session never waits for it after
+    its start. SIGTERM stops it (exit 0, its forwarded/dropped line on stderr: `summary`).
+
+    It prints its ready line only once the session's publisher reached it (`--wait-bus`: the
+    caller probes the bus meanwhile), so nothing published after `start` is lost to ZeroMQ's
+    slow joiner; `wait_inlet_s` also holds it until an LSL inlet (LabRecorder) records
+    octforce-events.
+    """
+
+    BUS_WAIT_S = 10.0
+
+    def __init__(
+        self,
+        bus_endpoint: str,
+        estimate_endpoint: str,
+        session_id: str,
+        devices: dict[str, str] | None = None,
+        config_path: Path | None = None,
+        wait_inlet_s: float | None = None,
+    ):
+        cmd = [sys.executable, "-m", "rig.cli", "lsl", "--bus", bus_endpoint,
+               "--estimates", estimate_endpoint, "--session-id", session_id,
+               "--wait-bus", f"{self.BUS_WAIT_S:g}"]  # fmt: skip
+        if config_path is not None:
+            cmd += ["--config", str(config_path)]
+        if wait_inlet_s is not None:
+            cmd += ["--wait-inlet", f"{wait_inlet_s:g}"]
+        for key, value in (devices or {}).items():
+            cmd += ["--device", f"{key}={value}"]
+        super().__init__("the LSL bridge", cmd, die_with_parent=True)
+        self.wait_inlet_s = wait_inlet_s
+
+    def start(self, timeout_s: float | None = None) -> dict:
+        if timeout_s is None:
+            timeout_s = 20.0 + self.BUS_WAIT_S + (self.wait_inlet_s or 0.0)
+        return super().start(timeout_s)
+
+    @property
+    def summary(self) -> str | None:
+        """Its last `rig lsl: forwarded: ...` line (after close), or None."""
+        for line in reversed(self.lines):
+            if line.startswith("rig lsl: forwarded:"):
+                return line
+        return None
+
+    def exit_status(self) -> int | None:
+        """Its exit status once it has exited by itself, else None (still running)."""
+        p = self.proc
+        return None if p is None else p.poll()

@@ -218,6 +218,12 @@ def _as_default_type(default: Any, value: Any) -> Any:
     return value
 
 
+# keys that were removed in favour of another one: their "unknown key" problem names the new one
+MOVED = {
+    "ftsensor.stale_periods": "safety.wrench_stale_periods",
+}
+
+
 def _merge(
     default: dict, user: Mapping, problems: list[Problem], bad: set[str], prefix: str = ""
 ) -> dict:
@@ -227,7 +233,8 @@ def _merge(
         name = f"{prefix}{key}"
         if key not in default:
             known = ", ".join(sorted(default))
-            problems.append(Problem(name, value, f"unknown key (known here: {known})"))
+            hint = f"; set {MOVED[name]} instead" if name in MOVED else ""
+            problems.append(Problem(name, value, f"unknown key{hint} (known here: {known})"))
             continue
         dv = default[key]
         if isinstance(dv, dict):

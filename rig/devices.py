@@ -171,7 +171,10 @@ class RigDevices:
             if force_sensor:
                 ft = cfg["ftsensor"]
                 say(f"force sensor: connecting to {sensor_address(ft)} ({ft['transport']})")
-                sensor = ForceSensor.from_config(ft.to_dict() if hasattr(ft, "to_dict") else ft)
+                # one stale setting for the wrench stream: the watchdog's, the driver's stalls too
+                sensor = ForceSensor.from_config(
+                    ft, stale_periods=cfg["safety"]["wrench_stale_periods"]
+                )
                 opened.append(sensor)
             say(f"oct: connecting to {cfg['oct']['url']}")
             grabber = grabber_from_config(cfg["oct"])

@@ -250,7 +250,9 @@ class Bridge:
             "experiment", "" if self.experiment is None else str(self.experiment)
         )
         session.append_child_value(
-            "experiments", "marked in octforce-events: 'start: experiment N -> FILE'"
+            "experiments",
+            "marked in octforce-events: 'start: experiment N -> FILE', "
+            "'end: experiment N: STATUS -> FILE'",
         )
         dev = desc.append_child("device")
         for field, value in self.devices.get(spec.device, {}).items():
@@ -311,6 +313,8 @@ class Bridge:
                 m = _START.match(detail)
                 if m:
                     self.experiment = int(m.group(1))
+            elif kind == "end":
+                self.experiment = None
             self._marker(f"{kind}: {detail}" if detail else kind, t_ns)
         elif topic == "estimate":
             model = h.get("model")
@@ -402,6 +406,24 @@ class Bridge:
         if self._thread is not None:
             self._thread.join(timeout_s)
         self.outlets.clear()  # the outlets close when their last reference goes
+
+    def wait_bus(self, timeout_s: float) -> bool:
+        """Whether the session's publisher reached the bus subscribers (a probe seen by run()'s
+        thread: rig.bus.connect) within timeout_s; the publisher must be probing."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            subs = [s for s in self.subscribers if s.endpoint == self.bus_endpoint]
+            if subs and all(s.probed for s in subs):
+                return True
+            if self.error is not None:
+                raise self.error
+            time.sleep(0.02)
+        return False
+
+    def wait_consumers(self, timeout_s: float, key: str = "event") -> bool:
+        """Whether an LSL inlet (LabRecorder) consumes the `key` stream within timeout_s."""
+        outlet = self.outlets.get(key)
+        return bool(outlet is not None and outlet.wait_for_consumers(float(timeout_s)))
 
     def dropped(self) -> dict[str, int]:
         """Per stream: bus gaps (the publisher's HWM), rejected messages, unusable messages."""

@@ -77,6 +77,8 @@ class SessionOptions:
     estimate_device: str = "cpu"
     no_sensor: bool = False  # session.force_sensor = false: estimates alone protect the tissue
     demo_stop: bool = False  # with mock: the last experiment to depth_max_mm, past the limit
+    lsl: bool = False  # run `rig lsl` beside the session (its bus as LSL outlets)
+    lsl_wait_s: float | None = None  # with lsl: wait for an LSL inlet before any motion
 
 
 class Session:
@@ -103,6 +105,7 @@ class Session:
         listen_bus: bool = False,
         require_estimates: bool | None = None,
         estimator_info: dict | None = None,
+        on_connected: Callable[[Session], Any] | None = None,
     ):
         self.cfg = cfg
         self.plans = plans
@@ -116,6 +119,9 @@ class Session:
             decide = named_operator(clear_stops_as)
         self.decide: Decide = decide or never_clear
         self.on_experiment_start = on_experiment_start
+        # after the devices are open and identified, before the `identity` event and any motion
+        # (rig session --lsl starts its bridge here, with the devices' identities)
+        self.on_connected = on_connected
         self.listen_bus = listen_bus
         s = cfg["safety"]
         self.has_sensor = bool(cfg["session"]["force_sensor"])
@@ -226,6 +232,9 @@ class Session:
             self.safety.listen_bus(
                 cfg["bus"]["estimate_endpoint"], getattr(self.publisher, "src", None)
             )
+        if self.on_connected is not None:
+            self.on_connected(self)
+        fan.publish_event("identity", json.dumps(devices.identity(), default=str))
         s = cfg["safety"]
         fan.publish_event(
             "limits",
@@ -297,6 +306,7 @@ class Session:
                     if progress is not None and hasattr(progress, "close"):
                         progress.close()
                 self.results.append(result)
+                self._publish_end(result)
                 if not proc.after(self.decide):
                     for p in self.plans[i + 1 :]:
                         self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
@@ -319,9 +329,17 @@ class Session:
     def _abort_open(self, status: str) -> None:
         proc = self.procedure
         if proc is not None and proc.recording:
+            path = getattr(getattr(self.fanout.recorder, "writer", None), "path", None)
             result = ExperimentResult(len(self.results), None, status)
             proc.finish(result, status)
             self.results.append(result)
+            self._publish_end(result, path)
+
+    def _publish_end(self, result: ExperimentResult, path: Path | None = None) -> None:
+        """The `end` event on the bus, once the experiment's file is closed with its status."""
+        path = result.path if path is None else path
+        where = f" -> {path}" if path is not None else ""
+        self.fanout.publish_event("end", f"experiment {result.index}: {result.status}{where}")
 
     def close(self) -> None:
         if self.safety is not None:

@@ -231,12 +231,6 @@ class FTSensor(SectionBase):
     start_retry_timeout_s: float = setting(
         0.1, "wait for the first record after each start request", "s", positive(10)
     )
-    stale_periods: int = setting(
-        25,
-        "no record for this many periods (at rate_hz) = a stalled stream",
-        "periods",
-        between(2, 100000),
-    )
     max_sequence_jump_s: float = setting(
         1.0,
         "an rdt_sequence jump longer than this many seconds of records (at rate_hz, beyond what "
@@ -247,7 +241,8 @@ class FTSensor(SectionBase):
     )
     sequence_faults_stop: int = setting(
         3,
-        'this many sequence faults within stale_periods: a stop ("wrench stream fault")',
+        "this many sequence faults within safety.wrench_stale_periods (at rate_hz): a stop "
+        '("wrench stream fault")',
         rule=between(1, 1000),
     )
     can_interface: str = setting("socketcan", "python-can interface", rule=non_empty())
@@ -390,8 +385,9 @@ class Safety(SectionBase):
         "motion",
     )
     wrench_stale_periods: int = setting(
-        50, "no wrench for this many periods (100 ms at 500 Hz): stop", "periods",
-        between(2, 100000),
+        50, "no wrench for this many ftsensor periods (100 ms at 500 Hz): stop; also the "
+        "driver's stall period (stall/resumed events) and its sequence-fault window",
+        "periods", between(2, 100000),
     )  # fmt: skip
     volume_stale_periods: int = setting(
         12, "no volume for this many periods (200 ms at 60 Hz): stop", "periods",

@@ -26,6 +26,8 @@ def test_user_file_merges_over_default(tmp_path):
     [
         ("[hexapod]\nmax_velocty = 5\n", "hexapod.max_velocty", "unknown key"),
         ("[hexapd]\nurl = 'tcp://x:1'\n", "hexapd", "unknown key"),
+        # one stale setting for the wrench stream: the old driver key is refused, naming it
+        ("[ftsensor]\nstale_periods = 25\n", "ftsensor.stale_periods", "unknown key"),
         ("[hexapod]\nmax_velocity = 'fast'\n", "hexapod.max_velocity", "must be a number"),
         ("[hexapod]\nmax_velocity = -1.0\n", "hexapod.max_velocity", "must be > 0"),
         ("[ftsensor]\ntransport = 'usb'\n", "ftsensor.transport", "one of"),
@@ -43,6 +45,15 @@ def test_bad_values_are_refused_with_key_value_and_rule(tmp_path, text, key, wor
     assert e.value.key == key
     assert words in str(e.value)
     assert key in str(e.value)
+
+
+def test_the_removed_ftsensor_stale_periods_names_the_one_stale_setting(tmp_path):
+    f = tmp_path / "rig.toml"
+    f.write_text("[ftsensor]\nstale_periods = 25\n")
+    with pytest.raises(ConfigError) as e:
+        config.load(f)
+    assert "unknown key; set safety.wrench_stale_periods instead" in str(e.value)
+    assert "stale_periods" not in config.load()["ftsensor"].to_dict()
 
 
 def test_invalid_toml_is_refused(tmp_path):

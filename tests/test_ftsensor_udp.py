@@ -339,10 +339,14 @@ def test_from_config_builds_a_working_sensor_from_the_default_section(rig):
 
     make, _ = rig
     mock, ready = make(rate_hz=500.0)
-    section = dict(load()["ftsensor"])
+    cfg = load()
+    section = dict(cfg["ftsensor"])
     host, tcp = ready["tcp"].rsplit(":", 1)
     section.update(host=host, udp_port=int(ready["udp"].rsplit(":", 1)[1]), tcp_port=int(tcp))
-    with ForceSensor.from_config(section) as s:
+    stale = cfg["safety"]["wrench_stale_periods"]
+    with ForceSensor.from_config(section, stale_periods=stale) as s:
         assert s.calibration.source == "tcp"
+        # the one stale setting of the wrench stream: the driver's stall period is the watchdog's
+        assert s.source.stale_ns == int(stale * 1e9 / section["rate_hz"])
         out = stream(s, 0.2)
         assert len(out) > 50 and s.counters["lost"] == 0

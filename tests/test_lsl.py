@@ -307,3 +307,164 @@ def test_a_mock_session_arrives_over_lsl_sample_for_sample_with_its_markers(tmp_
     i_start, i_trip = texts.index(starts[0]), texts.index(trips[0])
     assert i_start < i_trip and mts[i_start] < mts[i_trip]
     assert t_ns[0] / 1e9 - 1.0 < mts[i_start] < mts[i_trip] <= t_ns[-1] / 1e9 + 1.0
+
+
+def test_rig_session_lsl_runs_the_bridge_beside_it_with_identities_and_markers(tmp_path):
+    """`rig session --mock --lsl`: the session starts `rig lsl` itself (the devices' identities
+    as --device), holds its motion until this inlet records the markers (--lsl-wait), and the
+    wrench samples, the identity/start/end markers and the bridge's summary all come through."""
+    from recorder import open_experiment
+
+    sid = _sid()
+    conf = tmp_path / "rig.toml"
+    conf.write_text(
+        tomli_w.dumps(
+            {
+                "bus": {
+                    "endpoint": f"ipc://{tmp_path}/bus.sock",
+                    "estimate_endpoint": f"ipc://{tmp_path}/est.sock",
+                },
+                "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
+                # 2 s watchdogs: a busy shared core must not stop the session (not tested here)
+                "safety": {"volume_stale_periods": 120, "wrench_stale_periods": 1000},
+            }
+        )
+    )
+    env = dict(os.environ, LSLAPICFG=str(_LSL_CFG), PYTHONUNBUFFERED="1")
+    session = subprocess.Popen(
+        [*RIG, "session", "--mock", "--lsl", "--lsl-wait", "60", "--config", str(conf),
+         "--experiments", "1", "--duration", "3", "--seed", "7",
+         "--out", str(tmp_path / "out"), "--session-id", sid, "--quiet"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    vals: list = []
+    ts: list = []
+    marks: list = []
+    mts: list = []
+    try:
+        wrench = _inlet("octforce-wrench", sid, timeout=60.0)  # the wrench inlet first: the
+        markers = _inlet("octforce-events", sid, timeout=30.0)  # session waits for this one
+        pose_dev = _desc(_inlet("octforce-pose", sid)).find("desc/device")
+        wrench_dev = _desc(wrench).find("desc/device")
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            running = session.poll() is None
+            for inlet, v, t in ((wrench, vals, ts), (markers, marks, mts)):
+                chunk, stamps = inlet.pull_chunk(timeout=0.05)
+                v.extend(chunk)
+                t.extend(stamps)
+            if not running:
+                break
+        for inlet, v, t in ((wrench, vals, ts), (markers, marks, mts)):
+            more, stamps = _pull_all(inlet, quiet_s=0.5, deadline_s=5.0)
+            v.extend(more)
+            t.extend(stamps.tolist())
+        out, _ = session.communicate(timeout=30)
+    finally:
+        if session.poll() is None:
+            session.kill()
+            session.communicate()
+    assert session.returncode == 0, out[-3000:]
+    # the bridge's own summary (its stderr line) is in the session's console output
+    assert "rig lsl: forwarded: octforce-wrench" in out and "dropped (bus gaps)" in out, out
+    assert "exited mid-session" not in out, out
+
+    # the hexapod's *IDN? answer in the descriptions, the calibration source, the OCT url
+    assert [pose_dev.findtext(k) for k in ("manufacturer", "model", "serial", "idn")] == [
+        "Physik Instrumente", "C-887.52", "118012345", IDN
+    ]  # fmt: skip
+    assert wrench_dev.findtext("calibration") in ("tcp", "http", "config")
+    files = sorted((tmp_path / "out" / sid).glob("exp-*.h5"))
+    assert len(files) == 1, out[-2000:]
+    with open_experiment(files[0]) as exp:
+        seq = np.asarray(exp["force/ft_sequence"], np.int64)
+        t_ns = np.asarray(exp["force/t_ns"], np.int64)
+        status = exp.status
+
+    # every recorded wrench sample, at its file time, for the same ft_sequence
+    got = np.asarray(vals, float)
+    stamps = np.asarray(ts, float)
+    lsl_seq = got[:, 4].astype(np.int64)
+    assert len(seq) > 100 and np.all(np.diff(lsl_seq) > 0)
+    idx = np.searchsorted(lsl_seq, seq)
+    assert np.all(idx < len(lsl_seq)) and np.array_equal(lsl_seq[idx], seq), "samples missing"
+    assert np.max(np.abs(stamps[idx] - t_ns / 1e9)) < 1e-6
+
+    texts = [m[0] for m in marks]
+    identity = [m for m in texts if m.startswith("identity: ")]
+    assert len(identity) == 1, texts
+    ident = json.loads(identity[0].removeprefix("identity: "))
+    assert ident["hexapod"]["idn"] == IDN
+    start = [m for m in texts if m.startswith("start: experiment 0 -> ")]
+    assert start == [f"start: experiment 0 -> {files[0]}"], texts
+    end_ = [m for m in texts if m.startswith("end: ")]
+    assert end_ == [f"end: experiment 0: {status} -> {files[0]}"], texts
+    i_id, i_start, i_end = (texts.index(x) for x in (identity[0], start[0], end_[0]))
+    assert i_id < i_start < i_end and mts[i_id] < mts[i_start] < mts[i_end]
+    # start: published as recording begins (a wrench's t_ns is its de-jittered device time, so
+    # the first recorded one may be a little earlier); end: after the file is closed
+    assert t_ns[0] / 1e9 - 1.0 < mts[i_start] < t_ns[-1] / 1e9 < mts[i_end]
+
+
+def _lsl_session_opts(tmp_path, sid):
+    from rig.session import SessionOptions
+
+    return SessionOptions(
+        mock=True, lsl=True, experiments=1, duration_s=2.0, seed=7, out=tmp_path / "out",
+        session_id=sid, quiet=True,
+        overrides={
+            "bus": {"endpoint": f"ipc://{tmp_path}/bus.sock",
+                    "estimate_endpoint": f"ipc://{tmp_path}/est.sock"},
+            "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
+            "safety": {"volume_stale_periods": 120, "wrench_stale_periods": 1000},
+        },
+    )  # fmt: skip
+
+
+def test_a_bridge_that_does_not_start_refuses_the_session_before_any_motion(
+    tmp_path, monkeypatch, capsys
+):
+    from rig.children import LslChild
+    from rig.commands.session import run_session
+
+    # the real `rig lsl`, refusing: no probe from the bus can arrive within 0 s (exit 4)
+    monkeypatch.setattr(LslChild, "BUS_WAIT_S", 0.0)
+    sid = _sid()
+    assert run_session(_lsl_session_opts(tmp_path, sid)) == 4
+    out = capsys.readouterr().out
+    refusals = [ln for ln in out.splitlines() if ln.startswith("rig session: refused")]
+    assert len(refusals) == 1 and "--lsl: the LSL bridge" in refusals[0], out
+    assert "no message from the bus publisher" in refusals[0], out
+    assert "hexapod: referencing" not in out and "experiment 0" not in out, out
+    assert not list((tmp_path / "out" / sid).glob("exp-*.h5"))
+    assert "Traceback" not in out
+
+
+def test_a_bridge_that_dies_mid_session_is_reported_and_the_session_goes_on(
+    tmp_path, monkeypatch, capsys
+):
+    import threading
+
+    from rig.children import LslChild
+    from rig.commands.session import run_session
+
+    started = LslChild.start
+
+    def start_then_die(self, timeout_s=None):
+        ready = started(self, timeout_s)
+        proc = self.proc
+        threading.Timer(0.5, proc.kill).start()  # SIGKILL: no summary line
+        return ready
+
+    monkeypatch.setattr(LslChild, "start", start_then_die)
+    sid = _sid()
+    assert run_session(_lsl_session_opts(tmp_path, sid)) == 0
+    out = capsys.readouterr().out
+    assert "lsl: rig lsl exited mid-session (status -9)" in out, out
+    assert "the session goes on without LSL" in out
+    from recorder import open_experiment
+
+    files = list((tmp_path / "out" / sid).glob("exp-*.h5"))
+    assert len(files) == 1, out
+    with open_experiment(files[0]) as exp:  # recorded to its end: LSL is not the safety path
+        assert not exp.status.startswith("aborted"), exp.status

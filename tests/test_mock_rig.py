@@ -129,6 +129,22 @@ def test_world_pressing_shows_up_at_the_force_sensor_and_in_the_truth(mock_rig):
 
 
 @pytest.mark.parametrize(
+    "mock_rig", [{"overrides": {"safety": {"wrench_stale_periods": 40}}}], indirect=True
+)
+def test_the_driver_judges_stalls_on_the_one_wrench_stale_setting(mock_rig):
+    """[safety] wrench_stale_periods is the watchdog's period and the force sensor driver's."""
+    from rig.devices import RigDevices
+
+    cfg = mock_rig.config()
+    devices = RigDevices.open(cfg)
+    try:
+        stale_ns = devices.sensor.source.stale_ns
+    finally:
+        devices.close()
+    assert stale_ns == int(40 * 1e9 / cfg["ftsensor"]["rate_hz"])
+
+
+@pytest.mark.parametrize(
     "mock_rig", [{"overrides": {"mock": {"material": "tissue"}}}], indirect=True
 )
 def test_the_fixture_takes_overrides_by_indirect_parametrisation(mock_rig):

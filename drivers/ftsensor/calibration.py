@@ -150,9 +150,9 @@ class Calibration(NamedTuple):
         return cls(
             cpf,
             cpt,
-            section.get("force_unit", "N"),
-            section.get("torque_unit", "N-m"),
-            tuple(section.get("scale_factors", (1,) * 6)),
+            section["force_unit"],
+            section["torque_unit"],
+            tuple(section["scale_factors"]),
             "config",
         ).check(
             "calibration from the config ([ftsensor])",
@@ -240,12 +240,11 @@ def read_tcp(host: str, port: int = codec.TCP_PORT, timeout: float = 2.0) -> Cal
 
 def load(section: dict, timeout: float = 2.0) -> Calibration:
     """The calibration the [ftsensor] section names: "tcp", "http" or "config"."""
-    how = section.get("calibration", "tcp")
-    host = section.get("host", "127.0.0.1")
+    how = section["calibration"]
     if how == "tcp":
-        return read_tcp(host, int(section.get("tcp_port", codec.TCP_PORT)), timeout)
+        return read_tcp(section["host"], int(section["tcp_port"]), timeout)
     if how == "http":
-        return read_http(host, int(section.get("http_port", 80)), timeout)
+        return read_http(section["host"], int(section["http_port"]), timeout)
     if how == "config":
         return Calibration.from_config(section)
     raise FTSensorError(f"ftsensor.calibration = {how!r}: must be 'tcp', 'http' or 'config'")

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 from . import calibration as _cal
 from .calibration import Calibration
@@ -108,35 +109,40 @@ class ForceSensor:
         self._delivery = self.source = self._client
 
     @classmethod
-    def from_config(cls, section: dict, **overrides) -> ForceSensor:
-        """From the [ftsensor] section (a plain dict); keyword overrides win (e.g. can_bus)."""
-        s = dict(section)
+    def from_config(
+        cls, section: Mapping[str, Any], *, stale_periods: int, **overrides
+    ) -> ForceSensor:
+        """From the full, validated [ftsensor] section (every key present; a typed section or a
+        plain dict) and the stall period (`[safety] wrench_stale_periods`: the one stale setting
+        of the wrench stream, also the sequence-fault window); keyword overrides win (e.g.
+        can_bus)."""
+        s = section
         kw = {
-            "transport": s.get("transport", "udp"),
-            "host": s.get("host", "127.0.0.1"),
-            "udp_port": s.get("udp_port", 49152),
-            "tcp_port": s.get("tcp_port", 49151),
-            "http_port": s.get("http_port", 80),
-            "calibration_source": s.get("calibration", "tcp"),
-            "counts_per_force": s.get("counts_per_force", 1e6),
-            "counts_per_torque": s.get("counts_per_torque", 1e6),
-            "force_unit": s.get("force_unit", "N"),
-            "torque_unit": s.get("torque_unit", "N-m"),
-            "rate_hz": s.get("rate_hz", 500.0),
-            "mode": s.get("mode", "realtime"),
-            "queue_size": s.get("queue_size", 20000),
-            "rcvbuf_bytes": s.get("rcvbuf_bytes", 4 << 20),
-            "start_retries": s.get("start_retries", 10),
-            "start_retry_timeout_s": s.get("start_retry_timeout_s", 0.1),
-            "stale_periods": s.get("stale_periods", 25),
-            "max_sequence_jump_s": s.get("max_sequence_jump_s", 1.0),
-            "sequence_faults_stop": s.get("sequence_faults_stop", 3),
-            "can_interface": s.get("can_interface", "socketcan"),
-            "can_channel": s.get("can_channel", "can0"),
-            "can_bitrate": s.get("can_bitrate", 500000),
-            "can_base_id": s.get("can_base_id", 1),
-            "can_data": s.get("can_data", "long"),
-            "scale_factors": s.get("scale_factors", (1, 1, 1, 1, 1, 1)),
+            "transport": s["transport"],
+            "host": s["host"],
+            "udp_port": s["udp_port"],
+            "tcp_port": s["tcp_port"],
+            "http_port": s["http_port"],
+            "calibration_source": s["calibration"],
+            "counts_per_force": s["counts_per_force"],
+            "counts_per_torque": s["counts_per_torque"],
+            "force_unit": s["force_unit"],
+            "torque_unit": s["torque_unit"],
+            "rate_hz": s["rate_hz"],
+            "mode": s["mode"],
+            "queue_size": s["queue_size"],
+            "rcvbuf_bytes": s["rcvbuf_bytes"],
+            "start_retries": s["start_retries"],
+            "start_retry_timeout_s": s["start_retry_timeout_s"],
+            "stale_periods": stale_periods,
+            "max_sequence_jump_s": s["max_sequence_jump_s"],
+            "sequence_faults_stop": s["sequence_faults_stop"],
+            "can_interface": s["can_interface"],
+            "can_channel": s["can_channel"],
+            "can_bitrate": s["can_bitrate"],
+            "can_base_id": s["can_base_id"],
+            "can_data": s["can_data"],
+            "scale_factors": s["scale_factors"],
         }
         kw.update(overrides)
         return cls(**kw)
@@ -195,9 +201,10 @@ class ForceSensor:
     def add_fault_listener(self, fn: Callable[[dict], None]) -> None:
         """fn(info) runs in the receive thread for each stream fault: kind "sequence" (an
         implausible rdt_sequence / CAN sample number, never handed on; `stop` True when
-        `sequence_faults_stop` of them came within the stale period: the stream cannot be trusted,
-        trip the stop) or "resync" (the numbering really moved and is followed again); `detail`
-        says what came and what was expected."""
+        `sequence_faults_stop` of them came within the stale period (the stall period, from
+        `[safety] wrench_stale_periods`): the stream cannot be trusted, trip the stop) or
+        "resync" (the numbering really moved and is followed again); `detail` says what came and
+        what was expected."""
         self._client.add_fault_listener(fn)
 
     @property

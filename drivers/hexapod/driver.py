@@ -118,8 +118,8 @@ class Hexapod:
             workspace_max=section["workspace_max"],
             max_velocity=section["max_velocity"],
             reference_timeout_s=section["reference_timeout_s"],
-            write_timeout_s=section.get("write_timeout_s", DEFAULT_WRITE_TIMEOUT_S),
-            stop_timeout_s=section.get("stop_timeout_s", DEFAULT_STOP_TIMEOUT_S),
+            write_timeout_s=section["write_timeout_s"],
+            stop_timeout_s=section["stop_timeout_s"],
         )
 
     # ------------------------------------------------------------------ link

@@ -42,7 +42,9 @@ def _trips(cfg, n: int, rng: random.Random) -> tuple[list[tuple[int, int]], int]
 
     hx = Hexapod.from_config(cfg["hexapod"])
     hx.connect()
-    sensor = ForceSensor.from_config(cfg["ftsensor"].to_dict())
+    sensor = ForceSensor.from_config(
+        cfg["ftsensor"], stale_periods=cfg["safety"]["wrench_stale_periods"]
+    )
     seqs: list[int] = []
     try:
         hx.servo(True)

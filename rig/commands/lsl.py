@@ -35,8 +35,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "118012345, 2.5.1.46' (an idn also gives manufacturer, model, serial, firmware), "
         "ftsensor.serial=FT12345; SECTION is hexapod, ftsensor, oct or estimator",
     )
+    parser.add_argument(
+        "--wait-bus",
+        type=float,
+        metavar="S",
+        help="print the ready line only once the bus publisher reaches the bridge (its probes "
+        "seen, as rig session --lsl sends them); refused (exit 4) after S seconds",
+    )
+    parser.add_argument(
+        "--wait-inlet",
+        type=float,
+        metavar="S",
+        help="hold the ready line until an LSL inlet (LabRecorder) consumes octforce-events, "
+        "at most S seconds (then it goes on, saying so on stderr)",
+    )
     parser.add_argument("--no-volumes", action="store_true", help="no octforce-depthmap stream")
     parser.add_argument("--no-estimates", action="store_true", help="no octforce-estimate stream")
+
+
+class LslBusError(RuntimeError):
+    """The session's bus publisher never reached the bridge (--wait-bus): exit 4."""
+
+    exit_code = 4
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,6 +90,18 @@ def run(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         bridge.start()
+        if args.wait_bus is not None and not bridge.wait_bus(args.wait_bus):
+            raise LslBusError(
+                f"no message from the bus publisher {bridge.bus_endpoint} within "
+                f"{args.wait_bus:g} s (--wait-bus)"
+            )
+        if args.wait_inlet is not None and not bridge.wait_consumers(args.wait_inlet):
+            print(
+                f"rig lsl: no LSL inlet on octforce-events within {args.wait_inlet:g} s "
+                "(--wait-inlet): going on",
+                file=sys.stderr,
+                flush=True,
+            )
         ready = {
             "ready": "lsl",
             "streams": [s.name for s in bridge.specs.values()],

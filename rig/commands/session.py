@@ -1,13 +1,15 @@
 """`rig session`: an acquisition session (connect, reference, tare, find contact, N experiments).
 
-`run_session(opts)` is the whole command: the mock rig (`--mock`) and the estimator (`--estimate`)
-in child processes (rig.children), the bus publisher, the display (`--display`), the Session
+`run_session(opts)` is the whole command: the mock rig (`--mock`), the estimator (`--estimate`)
+and the LSL bridge (`--lsl`, started once the devices are identified, before any motion) in child
+processes (rig.children), the bus publisher, the display (`--display`), the Session
 (rig.session: devices, safety path, fan-out, procedure), then the summary (rig.console).
 
 Exit status: 0 when every experiment completed or was stopped by the safety path as designed
 (the stop is the feature working), 1 when a device failed and the session aborted, 2 for a
 configuration refused before any motion, 3 for an output folder (or truth file) that cannot be
-written or a missing --estimate checkpoint, 130 when the operator pressed Ctrl-C. The 2 and 3
+written or a missing --estimate checkpoint, 4 for an LSL bridge (--lsl) that did not start
+(refused before any motion), 130 when the operator pressed Ctrl-C. The 2 and 3
 refusals come before anything connects, binds or is written (one line on stderr, see rig/cli.py).
 """
 
@@ -18,12 +20,13 @@ import errno
 import json
 import os
 import sys
+import threading
 from pathlib import Path
 
 from rich.console import Console
 
 from rig import bus
-from rig.children import EstimatorChild, MockChild
+from rig.children import EstimatorChild, LslChild, MockChild
 from rig.cli import UsageError
 from rig.config import ConfigError
 from rig.console import (
@@ -34,10 +37,16 @@ from rig.console import (
     summary_table,
     terminal_operator,
 )
-from rig.devices import SessionError
+from rig.devices import RigDevices, SessionError
 from rig.plan import ExperimentPlan
 from rig.procedure import ExperimentResult
 from rig.session import Session, SessionOptions, load_config, make_plans, session_id_now
+
+
+class LslStartError(SessionError):
+    """`rig lsl` (--lsl) did not start: the session refuses before any motion (exit 4)."""
+
+    exit_code = 4
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,6 +89,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--estimate-device", default="cpu", help="torch device of the estimator (cpu, cuda)"
     )
     parser.add_argument(
+        "--lsl",
+        action="store_true",
+        help="run rig lsl beside the session: its bus and estimates as Lab Streaming Layer "
+        "outlets with the devices' identities (docs/lsl.md; extra 'lsl'); not on the safety path",
+    )
+    parser.add_argument(
+        "--lsl-wait",
+        type=float,
+        metavar="S",
+        help="with --lsl: before any motion, wait up to S s for an LSL inlet (LabRecorder) "
+        "recording octforce-events, then go on",
+    )
+    parser.add_argument(
         "--no-sensor",
         action="store_true",
         help="no force sensor (session.force_sensor = false): needs --estimate and "
@@ -111,6 +133,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--truth needs --mock (a real rig has no truth file)")
     if args.demo_stop and not args.mock:
         raise UsageError("--demo-stop needs --mock (it pushes past the mock phantom's limit)")
+    if args.lsl_wait is not None and not args.lsl:
+        raise UsageError("--lsl-wait needs --lsl")
+    if args.lsl_wait is not None and not 0 <= args.lsl_wait <= 3600:
+        raise UsageError(f"--lsl-wait {args.lsl_wait:g}: must be between 0 and 3600 s")
+    if args.lsl:
+        from rig.lsl import import_pylsl
+
+        import_pylsl()  # the missing 'lsl' extra: exit 2, before anything connects
     opts = SessionOptions(
         config_path=args.config,
         mock=args.mock,
@@ -129,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         estimate_device=args.estimate_device,
         no_sensor=args.no_sensor,
         demo_stop=args.demo_stop,
+        lsl=args.lsl,
+        lsl_wait_s=args.lsl_wait,
     )
     # refused here, before anything connects, binds or is written: one line on stderr
     if args.estimate is not None and not args.estimate.is_file():
@@ -171,6 +203,106 @@ def _start_display(console: Console, cfg, publisher: bus.Publisher):
     return display
 
 
+def lsl_devices(cfg, devices: RigDevices) -> dict[str, str]:
+    """The `--device` values for `rig lsl`: the hexapod's `*IDN?` answer, where the force
+    sensor's calibration came from, the OCT stream's URL."""
+    out: dict[str, str] = {}
+    try:
+        idn = devices.identity().get("hexapod", {}).get("idn")
+    except Exception:  # an identity that cannot be read leaves the config's fields
+        idn = None
+    if idn:
+        out["hexapod.idn"] = str(idn).strip()
+    if devices.sensor is not None:
+        source = getattr(getattr(devices.sensor, "calibration", None), "source", None)
+        out["ftsensor.calibration"] = str(source or cfg["ftsensor"]["calibration"])
+    out["oct.url"] = str(cfg["oct"]["url"])
+    return out
+
+
+class _LslBeside:
+    """`rig lsl` as a child beside the session (--lsl): started once the devices are open (with
+    their identities), watched (its death is reported, never a stop: LSL is not on the safety
+    path), stopped at the end with its summary line kept."""
+
+    def __init__(self, console: Console, opts: SessionOptions, session_id: str,
+                 failures: list[str]):  # fmt: skip
+        self.console = console
+        self.opts = opts
+        self.session_id = session_id
+        self.failures = failures
+        self.child: LslChild | None = None
+        self._stop = threading.Event()
+        self._watcher: threading.Thread | None = None
+
+    def start(self, session: Session, publisher: bus.Publisher | None) -> None:
+        """Session.on_connected: SessionError (LslStartError) when it does not start."""
+        if publisher is None:
+            raise LslStartError("--lsl: the LSL bridge needs the session's bus, which is not up")
+        cfg = session.cfg
+        child = LslChild(
+            publisher.endpoint, cfg["bus"]["estimate_endpoint"], self.session_id,
+            lsl_devices(cfg, session.devices), self.opts.config_path, self.opts.lsl_wait_s,
+        )  # fmt: skip
+        wait = f"; waiting up to {self.opts.lsl_wait_s:g} s for an LSL inlet" if (
+            self.opts.lsl_wait_s) else ""  # fmt: skip
+        self.console.print(f"lsl: starting rig lsl on {publisher.endpoint}{wait}", markup=False)
+        probing = threading.Event()
+
+        def probe() -> None:  # until its subscribers have seen the bus (rig lsl --wait-bus)
+            while not probing.wait(0.05):
+                try:
+                    publisher.probe()
+                except Exception:  # the publisher closed: start() fails on its own
+                    return
+
+        prober = threading.Thread(target=probe, name="lsl-probe", daemon=True)
+        prober.start()
+        try:
+            ready = child.start()
+        except SessionError as e:
+            raise LslStartError(f"--lsl: {e}") from e
+        finally:
+            probing.set()
+            prober.join(1.0)
+        self.child = child
+        self.console.print(f"lsl: {json.dumps(ready)}", markup=False, highlight=False)
+        self._watcher = threading.Thread(target=self._watch, name="lsl-watch", daemon=True)
+        self._watcher.start()
+
+    def _watch(self) -> None:
+        child = self.child
+        while child is not None and not self._stop.wait(0.5):
+            rc = child.exit_status()
+            if rc is not None:
+                tail = " | ".join(list(child.lines)[-3:]) or "(no output)"
+                line = f"lsl: rig lsl exited mid-session (status {rc}): {tail}"
+                self.console.print(
+                    f"{line}; the session goes on without LSL (not on the safety path)",
+                    markup=False,
+                )
+                self.failures.append(line)
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._watcher is not None:
+            self._watcher.join(2.0)
+        child, self.child = self.child, None
+        if child is None:
+            return
+        died = child.exit_status()
+        rc = child.close(5.0)
+        self.failures += child.failures
+        summary = child.summary
+        if summary is not None:
+            self.console.print(summary, markup=False, highlight=False)
+        elif died is None:
+            self.console.print(f"lsl: rig lsl printed no summary (exit status {rc})")
+        if died is None and rc not in (0, None):
+            self.failures.append(f"lsl: rig lsl exit status {rc} after SIGTERM")
+
+
 def run_session(opts: SessionOptions) -> int:
     """`rig session`: children, bus, display, the Session, the summary; the exit status."""
     console = Console(stderr=False, highlight=False, soft_wrap=True)
@@ -196,6 +328,8 @@ def run_session(opts: SessionOptions) -> int:
     failures: list[str] = []
     failure: str | None = None
     interrupted = False
+    lsl_error: str | None = None
+    lsl = _LslBeside(console, opts, session_id, failures) if opts.lsl else None
     try:
         if opts.mock:
             if opts.truth is not None:
@@ -239,6 +373,7 @@ def run_session(opts: SessionOptions) -> int:
             publisher=publisher, decide=decide, listen_bus=True,
             require_estimates=bool(cfg["safety"]["estimate_stop"] or opts.estimate is not None),
             estimator_info={"checkpoint": str(opts.estimate)} if opts.estimate else None,
+            on_connected=None if lsl is None else lambda s: lsl.start(s, publisher),
         )  # fmt: skip
         limit = cfg["safety"]["force_limit_n"]
 
@@ -247,10 +382,14 @@ def run_session(opts: SessionOptions) -> int:
 
         try:
             results = session.run(progress)
+        except LslStartError as e:  # before any motion: refused, not aborted
+            results = session.results
+            lsl_error = str(e)
         except Exception as e:  # the session already closed its files with the reason
             results = session.results
             failure = session.failure or f"{type(e).__name__}: {e}"
-        failure = failure or session.failure
+        if lsl_error is None:
+            failure = failure or session.failure
         interrupted = session.interrupted
         failures += session.failures
     except KeyboardInterrupt:
@@ -263,6 +402,8 @@ def run_session(opts: SessionOptions) -> int:
                 display.close()
             except Exception as e:  # counted and reported below
                 failures.append(f"display close: {type(e).__name__}: {e}")
+        if lsl is not None:
+            lsl.close()
         if estimator is not None:
             estimator.close()
             failures += estimator.failures
@@ -271,6 +412,10 @@ def run_session(opts: SessionOptions) -> int:
         if mock is not None:
             mock.close()
             failures += mock.failures
+    if lsl_error is not None:
+        report_failures(console, failures)
+        console.print(f"rig session: refused before any motion: {lsl_error}", markup=False)
+        return LslStartError.exit_code
     return _report(console, opts, cfg, out_dir, results, failures, failure, interrupted)
 
 
