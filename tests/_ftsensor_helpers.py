@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from drivers.ftsensor import ForceSensor
 from mocks.netft import NetFTMock
@@ -47,3 +48,23 @@ class Constant:
 
     def __call__(self, t_ns: int) -> np.ndarray:
         return self.value
+
+
+@pytest.fixture(name="rig")
+def netft_rig():
+    """make(**mock_kw) -> (mock, ready); sensor(mock, ready, **kw) -> ForceSensor; all closed."""
+    opened = []
+
+    def make(**kw):
+        mock = NetFTMock(**kw)
+        opened.append(mock)
+        return mock, mock.start()
+
+    def sensor(mock, ready, **kw):
+        s = sensor_for(mock, ready, **kw)
+        opened.append(s)
+        return s
+
+    yield make, sensor
+    for obj in reversed(opened):
+        obj.close()

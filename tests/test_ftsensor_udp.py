@@ -11,30 +11,13 @@ import pytest
 
 from drivers.ftsensor import ForceSensor, FTSensorError, codec
 from mocks.clock import DeviceClock
-from mocks.netft import NetFTMock
-from tests._ftsensor_helpers import Constant, TruthRows, sensor_for
+from tests._ftsensor_helpers import (
+    Constant,
+    TruthRows,
+    netft_rig,  # noqa: F401  (the `rig` fixture)
+)
 
 pytestmark = pytest.mark.timeout(60)
-
-
-@pytest.fixture
-def rig():
-    """make(**mock_kw) -> (mock, ready); sensor(mock, ready, **kw) -> ForceSensor; all closed."""
-    opened = []
-
-    def make(**kw):
-        mock = NetFTMock(**kw)
-        opened.append(mock)
-        return mock, mock.start()
-
-    def sensor(mock, ready, **kw):
-        s = sensor_for(mock, ready, **kw)
-        opened.append(s)
-        return s
-
-    yield make, sensor
-    for obj in reversed(opened):
-        obj.close()
 
 
 def stream(sensor: ForceSensor, seconds: float, settle: float = 0.1) -> list:

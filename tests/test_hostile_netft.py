@@ -29,30 +29,14 @@ from recorder import open_experiment
 from recorder.transform import ForceChain, GravityCompensation, ToolTransform
 from rig import safety
 from rig.safety import ForceLimitMonitor, StopLatch
-from tests._ftsensor_helpers import endpoint, sensor_for
+from tests._ftsensor_helpers import (
+    endpoint,
+    netft_rig,  # noqa: F401  (the `rig` fixture)
+    sensor_for,
+)
 from tests._session_helpers import FAST, merged, run_session
 
 pytestmark = pytest.mark.timeout(120)
-
-
-@pytest.fixture
-def rig():
-    """make(**mock_kw) -> (mock, ready); sensor(mock, ready, **kw) -> ForceSensor; all closed."""
-    opened = []
-
-    def make(**kw):
-        mock = NetFTMock(**kw)
-        opened.append(mock)
-        return mock, mock.start()
-
-    def sensor(mock, ready, **kw):
-        s = sensor_for(mock, ready, **kw)
-        opened.append(s)
-        return s
-
-    yield make, sensor
-    for obj in reversed(opened):
-        obj.close()
 
 
 class Spoofer:
