@@ -224,10 +224,8 @@ def test_a_missing_lsl_extra_is_one_line_naming_it_and_exit_2(monkeypatch, capsy
 # ---------------------------------------------------------------------- integration
 
 
-def test_a_mock_session_arrives_over_lsl_sample_for_sample_with_its_markers(tmp_path):
-    from recorder import open_experiment
-
-    sid = _sid()
+def _session_config(tmp_path):
+    """A rig.toml for a short mock session on ipc:// bus endpoints in tmp_path."""
     conf = tmp_path / "rig.toml"
     conf.write_text(
         tomli_w.dumps(
@@ -238,11 +236,19 @@ def test_a_mock_session_arrives_over_lsl_sample_for_sample_with_its_markers(tmp_
                 },
                 "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
                 # 2 s watchdogs: on this shared test machine a busy core must not stop the
-                # session before its experiment (this test is about forwarding, not watchdogs)
+                # session before its experiment (these tests are about forwarding, not watchdogs)
                 "safety": {"volume_stale_periods": 120, "wrench_stale_periods": 1000},
             }
         )
     )
+    return conf
+
+
+def test_a_mock_session_arrives_over_lsl_sample_for_sample_with_its_markers(tmp_path):
+    from recorder import open_experiment
+
+    sid = _sid()
+    conf = _session_config(tmp_path)
     env = dict(os.environ, LSLAPICFG=str(_LSL_CFG), PYTHONUNBUFFERED="1")
     bridge = subprocess.Popen(
         [*RIG, "lsl", "--config", str(conf), "--session-id", sid,
@@ -316,20 +322,7 @@ def test_rig_session_lsl_runs_the_bridge_beside_it_with_identities_and_markers(t
     from recorder import open_experiment
 
     sid = _sid()
-    conf = tmp_path / "rig.toml"
-    conf.write_text(
-        tomli_w.dumps(
-            {
-                "bus": {
-                    "endpoint": f"ipc://{tmp_path}/bus.sock",
-                    "estimate_endpoint": f"ipc://{tmp_path}/est.sock",
-                },
-                "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
-                # 2 s watchdogs: a busy shared core must not stop the session (not tested here)
-                "safety": {"volume_stale_periods": 120, "wrench_stale_periods": 1000},
-            }
-        )
-    )
+    conf = _session_config(tmp_path)
     env = dict(os.environ, LSLAPICFG=str(_LSL_CFG), PYTHONUNBUFFERED="1")
     session = subprocess.Popen(
         [*RIG, "session", "--mock", "--lsl", "--lsl-wait", "60", "--config", str(conf),
