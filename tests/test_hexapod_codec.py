@@ -136,12 +136,14 @@ def test_check_errors_off_sends_no_err():
     assert c.query(b"POS? X\n") == b"X=1\n" and t.done()
 
 
-def test_stop_now_writes_24_then_clears_error_10():
-    t = ScriptedTransport([(b"\x18", None), (b"ERR?\n", b"10\n")])
+def test_stop_now_writes_only_24_and_the_next_err_absorbs_its_error_10():
+    t = ScriptedTransport([(b"\x18", None), (b"MOV X 1\n", None), (b"ERR?\n", b"10\n")])
     c = GcsClient(t, read_timeout_s=0.5)
     c.open()
     c.stop_now()
-    assert t.written == [b"\x18", b"ERR?\n"]
+    assert t.written == [b"\x18"]  # nothing awaited by the thread that stopped
+    c.command(b"MOV X 1\n")  # its ERR? reads the stop's 10: absorbed, not raised
+    assert t.written == [b"\x18", b"MOV X 1\n", b"ERR?\n"] and t.done()
 
 
 def _idn_script(tmn: bytes, tmx: bytes) -> list:

@@ -298,6 +298,25 @@ def test_a_write_that_cannot_leave_marks_the_link_lost_and_stop_now_still_return
         hx.close()
 
 
+def test_stop_now_on_an_idle_link_never_waits_for_an_answer_from_a_controller_gone_silent():
+    """The tripping thread (a receive thread, a watchdog) must not wait for ERR?: a controller
+    that takes #24 but answers nothing holds it for no longer than the write."""
+    ctl = SilentController()
+    hx = Hexapod(ctl.url, check_errors=False, read_timeout_s=30.0, stop_timeout_s=0.2)
+    hx.client.open()
+    conn = ctl.accept()
+    try:
+        t0 = time.monotonic()
+        hx.stop_now()  # idle link: the byte leaves; no ERR? is sent, none is awaited
+        took = time.monotonic() - t0
+        assert took < STOP_BOUND_S, f"stop_now() waited {took:.1f} s on a silent controller"
+        conn.settimeout(5.0)
+        assert conn.recv(64) == codec.SINGLE_CHAR["#24"]  # only the stop, no ERR? behind it
+    finally:
+        ctl.close()
+        hx.close()
+
+
 def test_close_is_bounded_while_a_write_is_blocked():
     ctl = SilentController()
     hx = Hexapod(ctl.url, check_errors=False, write_timeout_s=30.0)

@@ -339,9 +339,9 @@ class GcsClient:
         is cut behind the byte, and the link is lost until reconnect(). On a link already lost
         #24 is still tried (it never hurts) and HexapodConnectionLost is raised all the same.
 
-        Its error 10 is cleared in wire order: here when the link is idle, otherwise by the
-        next ERR? any thread reads (absorbed, not raised), so a safety thread calling this is
-        never held up by another thread's query.
+        Its error 10 is never read here: the next ERR? any thread sends absorbs it (not raised),
+        so the thread that trips (a receive thread, a watchdog) never waits on an answer, even
+        from a controller that has gone silent.
         """
         byte = codec.SINGLE_CHAR["#24"]
         link = self._transport
@@ -377,17 +377,3 @@ class GcsClient:
                 "is not taking what it is sent) and cut the link behind #24"
             )
             return
-        if not self._qlock.acquire(blocking=False):
-            return
-        try:
-            with self._stop_lock:
-                if not self._stops_pending:
-                    return  # a query's ERR? already read the 10
-            code = self._error_code()
-            if code == 10:
-                with self._stop_lock:
-                    self._stops_pending = 0
-            elif code != 0:
-                raise GcsError(code, "#24")
-        finally:
-            self._qlock.release()
