@@ -34,6 +34,11 @@ from collections import deque
 
 import numpy as np
 
+# np.median (each refit) imports numpy.ma on its first call: 16 ms on a quiet machine, holding
+# the import lock and the GIL, inside the receive thread that carries the force-limit check,
+# seconds into a stream. Imported here, when the driver is imported, instead.
+import numpy.ma  # noqa: F401
+
 
 class DeviceClockFit:
     """The line t_ns = t0 + intercept + slope * (x - x0), shared by the fits; one thread."""

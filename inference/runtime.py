@@ -139,6 +139,8 @@ class StreamingEstimator:
         compile: bool = False,
         model_name: str | None = None,
         threads: int | None = None,
+        blocks: bool = True,
+        freeze: bool | str = "auto",
     ) -> None:
         if threads is not None:  # process-wide: torch has one intra-op pool
             if threads < 1:
@@ -165,15 +167,23 @@ class StreamingEstimator:
         self.channels_last = bool(channels_last) and fuse
         self.fuse = fuse
         self.net = (
-            inference_copy(self.model, self.dtype, self.channels_last) if fuse else self.model
+            inference_copy(self.model, self.dtype, self.channels_last, blocks=blocks)
+            if fuse
+            else self.model
         )
         # unfused bf16 (a baseline): autocast does the casting
         self._autocast = self.bf16 and not fuse
         self.mode = self._choose_mode(reuse)
+        self._taps_cl = self.mode == "stem-taps" and self.channels_last and blocks
+        self.blocks = bool(blocks) and fuse
         self._rest = self._rest_fn()
         if compile:
             self._rest = torch.compile(self._rest, dynamic=False)
         self.compiled = bool(compile)
+        if freeze == "auto":  # measured: pays for ResNet4D's per-estimate network (see docs)
+            freeze = self.mode == "stem-taps" and fuse and self.device.type == "cpu"
+        self.freeze = bool(freeze) and not self.compiled
+        self._frozen = None  # the traced, frozen rest: built at the first estimate
         self._frames = _Ring(self.history)  # preprocessed frames (float32), for reference()
         self._codes = _Ring(self.history)  # per-frame encodings (modes stem-taps, frames)
         self.pushed = 0
@@ -293,7 +303,9 @@ class StreamingEstimator:
         frames = torch.stack([self._frames.item(j) for j in range(first, n)])
         codes = self._encode(frames)
         for code in codes:
-            self._codes.push(code)
+            # stem taps (kt, C, D, H, W) kept channels-last, (kt, D, H, W, C): the shift-add
+            # and the first block then read and write channels in order (one reorder per frame)
+            self._codes.push(code.permute(0, 2, 3, 4, 1) if self._taps_cl else code)
         self._encoded = n
         self.encoded_total += n - first
         return n - first
@@ -323,7 +335,10 @@ class StreamingEstimator:
         self.encode_ns = time.monotonic_ns() - t0
         with self._precision():
             if self.mode in ("stem-taps", "frames"):
-                y = self._rest(self._codes.window()[None])
+                codes = self._codes.window()
+                if self._taps_cl:
+                    codes = codes.permute(0, 1, 5, 2, 3, 4)
+                y = self._frozen_rest(codes[None]) if self.freeze else self._rest(codes[None])
             elif self.mode == "single":
                 y = self._rest(self._frames.newest()[None])
             else:
@@ -331,6 +346,14 @@ class StreamingEstimator:
         force = float(y.float().reshape(-1)[0])
         self.compute_ns = time.monotonic_ns() - t0
         return force
+
+    def _frozen_rest(self, x: torch.Tensor) -> torch.Tensor:
+        """The per-estimate network traced once (TorchScript) on the window's shape and frozen:
+        the same operations without Python between them (weights and per-frame constants
+        folded in). Built at the first estimate; the window's shape never changes."""
+        if self._frozen is None:
+            self._frozen = freeze_rest(self._rest, x)
+        return self._frozen(x)
 
     @torch.inference_mode()
     def reference(self) -> float:
@@ -355,8 +378,31 @@ class StreamingEstimator:
             "fused": self.fuse,
             "reuse": self.mode,
             "compiled": self.compiled,
+            "blocks": self.blocks,
+            "frozen": self.freeze,
             "threads": torch.get_num_threads(),
         }
+
+
+class _Rest(nn.Module):
+    def __init__(self, fn) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fn(x)
+
+
+def freeze_rest(fn, example: torch.Tensor):
+    """`fn` traced with torch.jit on `example` (the shapes it will always get) and frozen.
+    Tracing needs ordinary tensors: it runs outside inference mode, on a copy of the input."""
+    import warnings
+
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.jit's deprecation notices
+        x = example.clone()
+        traced = torch.jit.trace(_Rest(fn).eval(), x, check_trace=False)
+        return torch.jit.freeze(traced)
 
 
 def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -> dict:
@@ -370,8 +416,12 @@ def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -
         raise RuntimeError("flops_per_estimate: push a full window first")
     with torch.inference_mode():
         est._encode_pending()  # the window's frames encoded: what follows is one estimate's own
-        with FlopCounterMode(display=False) as fc:
-            est.estimate()
+        frozen, est.freeze = est.freeze, False  # the counter sees no op inside a frozen graph
+        try:
+            with FlopCounterMode(display=False) as fc:
+                est.estimate()
+        finally:
+            est.freeze = frozen
         estimate = float(fc.get_total_flops())
         with FlopCounterMode(display=False) as fc:
             frame = est.preprocess(raw) if raw is not None else est._frames.newest()

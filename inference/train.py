@@ -10,6 +10,11 @@ cuda`; each process trains on its DistributedSampler shard with `--batch` sample
 (DistributedDataParallel, NCCL on CUDA, gloo on CPU); rank 0 validates and writes checkpoints.
 Batch norm statistics are per process (no SyncBatchNorm), as a single-GPU run with the same
 per-process batch.
+
+TensorBoard (`logdir`, rank 0 only; docs/training.md): `train/loss` and `train/lr` every step,
+`train/epoch_loss` and `train/throughput` (samples per second over all processes) per epoch,
+`val/mae`, `val/rmae`, `val/pcc`, `val/mse` per validation (the numbers the checkpoint's metrics
+hold), all against the global step.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import datetime as _dt
 import hashlib
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,8 +39,18 @@ from inference import checkpoint, models
 from inference.checkpoint import FORMAT, STATE_FORMAT, CheckpointError, load_model
 from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
 
-__all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TrainConfig", "build_checkpoint",
-           "load_model", "param_digest", "predict", "state_path", "train"]  # fmt: skip
+__all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TensorBoardUnavailable",
+           "TrainConfig", "build_checkpoint", "default_logdir", "load_model", "param_digest",
+           "predict", "state_path", "train"]  # fmt: skip
+
+TB_HINT = "pip install 'octforce-rig[tensorboard]'"
+
+
+class TensorBoardUnavailable(RuntimeError):
+    """A logdir was asked for but the tensorboard package (the 'tensorboard' extra) is missing:
+    exit status 2, before any data is read."""
+
+    exit_code = 2
 
 
 class EMA:
@@ -94,11 +110,44 @@ class TrainConfig:
     cache_dir: str | None = None
     workers: int = 0
     progress: bool = True
+    logdir: str | None = None  # TensorBoard event files; None: none written
+    logdir_optional: bool = False  # tensorboard missing: warn once and train on (the default dir)
 
 
 def state_path(out: str | Path) -> Path:
     out = Path(out)
     return out.with_name(out.stem + ".last" + (out.suffix or ".pt"))
+
+
+def default_logdir(out: str | Path) -> Path:
+    """`rig train`'s TensorBoard folder beside the checkpoint: runs/ckpt.pt -> runs/ckpt.tb."""
+    out = Path(out)
+    return out.with_name(out.stem + ".tb")
+
+
+_tb_warned = False
+
+
+def _writer_class(cfg: TrainConfig, rank: int, log: Callable[[str], None]):
+    """torch's SummaryWriter when `cfg.logdir` is to be written (rank 0); None otherwise, or when
+    tensorboard is missing and the logdir optional (one warning per process)."""
+    global _tb_warned
+    if cfg.logdir is None:
+        return None
+    try:  # every process: an explicit logdir without the extra fails on all of them alike
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as e:
+        reason = f"{e.name or 'tensorboard'} is missing"
+        if not cfg.logdir_optional:
+            raise TensorBoardUnavailable(
+                f"--logdir {cfg.logdir}: TensorBoard logging needs the 'tensorboard' extra "
+                f"({reason}): {TB_HINT}"
+            ) from None
+        if not _tb_warned and rank == 0:
+            _tb_warned = True
+            log(f"warning: no TensorBoard logs ({reason}; {TB_HINT}); training goes on")
+        return None
+    return SummaryWriter if rank == 0 else None
 
 
 def _dist() -> tuple[int, int]:
@@ -182,6 +231,23 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
         torch.cuda.set_device(device)
     _set_seed(cfg.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
+    writer_class = _writer_class(cfg, rank, log)  # a missing extra: said before any data is read
+    writers: list = []
+    try:
+        return _train(cfg, log, distributed, rank, world, device, writer_class, writers)
+    finally:
+        for w in writers:
+            w.close()
+
+
+def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class, writers):
+    """The body of `train`. The SummaryWriter (`writer_class`, rank 0) is opened once the data
+    is read, so a refused run leaves no event file; it goes into `writers` for train to close."""
+    writer = None
+
+    def scalar(tag: str, value: float, at: int) -> None:
+        if writer is not None:
+            writer.add_scalar(tag, value, at)
 
     paths = find_experiments(cfg.data)
     train_paths, val_paths = split(paths, cfg.val)
@@ -193,6 +259,9 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
     val_set = ForceDataset(val_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir) if val_paths else None
     if len(train_set) == 0:
         raise ValueError(f"no training windows with p={cfg.p}, f={cfg.f} in {train_set.names}")
+    if writer_class is not None:
+        writer = writer_class(log_dir=str(cfg.logdir))
+        writers.append(writer)
 
     model = models.build(cfg.model, history=cfg.p).to(device)
     ema = EMA(model, cfg.ema)
@@ -227,6 +296,15 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
             y, yhat = predict(eval_model, val_set, device)
             metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
             metrics["val_mse"] = float(np.mean((yhat - y) ** 2))
+            if len(y) >= 2:  # the paper's relative MAE and Pearson's r (inference.evaluate)
+                from inference.evaluate import metrics as paper_metrics
+
+                m = paper_metrics(y, yhat)
+                metrics["val_rmae"], metrics["val_pcc"] = m["rel_mae"], m["pearson_r"]
+            for key, tag in (("val_mae", "mae"), ("val_rmae", "rmae"), ("val_pcc", "pcc"),
+                             ("val_mse", "mse")):  # fmt: skip
+                if key in metrics:
+                    scalar(f"val/{tag}", metrics[key], step)
         history.append(metrics)
         score = metrics.get("val_mae", -float(step))  # no validation set: keep the newest
         if score < best or val_set is None:
@@ -263,6 +341,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
         while step < total:
             epoch_losses: list[float] = []
             done_in_epoch = step - epoch * steps_per_epoch
+            t_epoch, samples = time.perf_counter(), 0
             if distributed:
                 sampler.set_epoch(epoch)
                 order = sampler
@@ -283,16 +362,24 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
                 opt.step()
                 ema.update(model)
                 step += 1
+                samples += x.shape[0]
                 losses.append(loss.item())
                 epoch_losses.append(losses[-1])
+                scalar("train/loss", losses[-1], step)
+                scalar("train/lr", opt.param_groups[0]["lr"], step)
                 info = f"loss {np.mean(losses[-20:]):.4g}"
                 if "val_mae" in last_val:
                     info += f"  val MAE {last_val['val_mae'] * 1e3:.1f} mN"
                 bar.update(task, completed=step, info=info)
+            elapsed = time.perf_counter() - t_epoch
+            if samples and elapsed > 0:  # every process runs the same steps of equal batches
+                scalar("train/throughput", samples * world / elapsed, step)
             finished_epoch = step >= (epoch + 1) * steps_per_epoch
             epoch += finished_epoch
             # the epoch's mean training loss over every process's steps
             extra = {"train_loss": _mean_over_ranks(epoch_losses, distributed, device)}
+            if epoch_losses:
+                scalar("train/epoch_loss", extra["train_loss"], step)
             if distributed and step >= total:
                 # DDP keeps the parameters identical on every process: check it, and record it
                 digests: list = [None] * world
@@ -309,7 +396,8 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
                 dist.barrier()
     result = {"steps": step, "epochs": epoch,
               "best_val_mae": best if math.isfinite(best) else None, "losses": losses,
-              "train_experiments": train_names, "val_experiments": val_names, **last_val}  # fmt: skip
+              "train_experiments": train_names, "val_experiments": val_names,
+              "logdir": str(cfg.logdir) if writer is not None else None, **last_val}  # fmt: skip
     if distributed:
         dist.destroy_process_group()
     return result if rank == 0 else {}

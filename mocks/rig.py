@@ -4,7 +4,9 @@ The hexapod mock owns the motion; the world turns it into the tip force and the 
 Net F/T mock serves that force (plus gravity, bias, drift, noise) and the OCT mock renders that
 surface, each on its own device clock (offset, drift, transport jitter from [mock]) so every
 session through it exercises the stack's synchronisation. A TruthWriter records what really
-happened. `rig mock`, `rig session --mock` and the `mock_rig` pytest fixture all use this.
+happened, and the world's hidden truth as its attributes (`truth_attrs`: the `[mock]` tool,
+surface and OCT latency, which differ from what the stack believes). `rig mock`, `rig session
+--mock` and the `mock_rig` pytest fixture all use this.
 
 The configuration reaches it as plain values: a mapping of the sections it reads (SECTIONS:
 `[mock]`, `[tool]`, `[ftsensor]`, `[oct]`), each a mapping of key to value, as rig.config
@@ -66,6 +68,19 @@ def config_overrides(endpoints: Mapping[str, Any]) -> dict:
     return out
 
 
+def truth_attrs(mock: Mapping[str, Any]) -> dict[str, Any]:
+    """The world's hidden truth, as the truth file's attributes (what a calibration is checked
+    against): tool mass, centre of mass, sensor mounting rotation, surface, OCT latency."""
+    return {
+        "tool_mass_kg": float(mock["tool_mass_kg"]),
+        "tool_com_mm": [float(x) for x in mock["tool_com_mm"]],
+        "sensor_rotation_deg": [float(x) for x in mock["sensor_rotation_deg"]],
+        "surface_z_mm": float(mock["surface_z_mm"]),
+        "surface_tilt_deg": [float(x) for x in mock["surface_tilt_deg"]],
+        "oct_latency_ns": int(mock["oct_latency_ns"]),
+    }
+
+
 class MockRig:
     """Every mock device of one simulated world; close() stops every thread and socket."""
 
@@ -124,7 +139,7 @@ class MockRig:
         try:
             if self.truth_path is not None:
                 self.truth_path.parent.mkdir(parents=True, exist_ok=True)
-                self.truth = TruthWriter(self.truth_path)
+                self.truth = TruthWriter(self.truth_path, attrs=truth_attrs(m))
             self.hexapod = HexapodMock(
                 host=self.host,
                 tcp_port=self.ports["hexapod"],
@@ -169,6 +184,7 @@ class MockRig:
                 seed=self.seed + 2,
                 material=m["material"],
                 fov_mm=tuple(o["fov_mm"]),
+                latency_ns=int(m["oct_latency_ns"]),
             )
             oct_ready = self.oct.start()
         except BaseException:

@@ -14,7 +14,8 @@ buffer under a lock, and a background thread writes the buffers out and flushes 
 strings because SWMR readers handle fixed-size rows safely; a command longer than 255 bytes is
 truncated and counted in the `truncated_commands` attribute at close.
 
-    TruthWriter(path, flush_interval_s=0.25)
+    TruthWriter(path, flush_interval_s=0.25, attrs=None)   attrs: the world's hidden truth
+                                                            (mocks.rig.truth_attrs)
         .tip(t_ns, force_xyz, indentation_mm)
         .netft_sent(t_send_ns, rdt_sequence, ft_sequence, counts, wrench_true)
         .oct_sent(t_send_ns, frame_index, t_mid_ns)
@@ -68,7 +69,14 @@ LAYOUT: dict[str, dict[str, tuple[str, tuple[int, ...], str]]] = {
 class TruthWriter:
     """Thread-safe, buffered appender of the truth layout; a background thread does the I/O."""
 
-    def __init__(self, path: str | Path, *, flush_interval_s: float = 0.25, chunk_rows: int = 4096):
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        flush_interval_s: float = 0.25,
+        chunk_rows: int = 4096,
+        attrs: dict | None = None,
+    ):
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
         self._lock = threading.Lock()  # guards the buffers
@@ -80,6 +88,8 @@ class TruthWriter:
         self._f = h5py.File(self.path, "w", libver="latest")
         self._f.attrs["schema"] = SCHEMA
         self._f.attrs["clock"] = "host time.monotonic_ns()"
+        for name, value in (attrs or {}).items():  # the world's hidden truth (mocks.rig)
+            self._f.attrs[name] = value
         self._ds: dict[str, dict[str, h5py.Dataset]] = {}
         for group, fields in LAYOUT.items():
             g = self._f.create_group(group)
@@ -199,12 +209,22 @@ class TruthWriter:
 
 
 class Truth(dict):
-    """`truth["tip/force"]` or `truth.tip.force`: numpy arrays, equal length within a group."""
+    """`truth["tip/force"]` or `truth.tip.force`: numpy arrays, equal length within a group;
+    `truth.attrs`: the file's attributes (the world's hidden truth: `tool_mass_kg`, ...)."""
+
+    attrs: dict
 
     def __getattr__(self, group: str) -> SimpleNamespace:
         if group.startswith("_") or group not in LAYOUT:
             raise AttributeError(group)
         return SimpleNamespace(**{n: self[f"{group}/{n}"] for n in LAYOUT[group]})
+
+
+def _plain(value):
+    """An HDF5 attribute as a plain Python value (arrays as lists)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def open_truth(path: str | Path) -> Truth:
@@ -219,6 +239,7 @@ def open_truth(path: str | Path) -> Truth:
         f = h5py.File(path, "r")
     out = Truth()
     with f:
+        out.attrs = {k: _plain(v) for k, v in f.attrs.items()}
         schema = int(f.attrs.get("schema", -1))
         if schema != SCHEMA:
             raise ValueError(f"{path}: truth schema = {schema}, expected {SCHEMA}")

@@ -9,8 +9,10 @@ between steps interpolate, queries past the newest step integrate up to it first
 the present: see Causality), so every consumer sees one consistent history whatever thread asks.
 
 Geometry (docs/design.md, Frames): pose [X Y Z mm, U V W deg], platform rotation R = Rx(U)·Ry(V)·Rz(W)
-(PI's order, pivot at the platform origin); the sensor sits at `tool.sensor_offset_mm` with
-mounting rotation `tool.sensor_rotation_deg`; the tip is `needle_length_mm` along `needle_axis`
+(PI's order, pivot at the platform origin); the sensor sits at `tool.sensor_offset_mm` with the
+TRUE mounting rotation `mock.sensor_rotation_deg`, and the tool's true mass and centre of mass
+are `mock.tool_mass_kg`, `mock.tool_com_mm` (the hidden truth: the stack believes `[tool]`,
+see `true_tool`); the tip is `needle_length_mm` along `needle_axis`
 (platform coordinates) from the sensor origin. The tip frame is recorder.transform's: origin at
 the tip, z along the needle (sensor to tip), x the platform's x made orthogonal to z (its y when
 the needle lies along x), y = z × x. The surface is the plane through the tip's position at pose (0, 0, surface_z_mm, 0, 0, 0),
@@ -21,7 +23,8 @@ h(d) = d^n + c_layer * max(0, d - d_layer)^2 (d in mm; the layer term is the tis
 deeper structure), normal force F = k * (g_inf*h + sum q_i) + p, where each Maxwell branch
 obeys q_i' = g_i * h' - q_i / tau_i and the damping p follows k * lam * h * d' (Hunt-Crossley)
 through a first-order lag, p' = (k * lam * h * d' - p) / rate_tau_s. So force depends on
-indentation and its rate, relaxes at a held depth, and depends on history. F >= 0 (no adhesion).
+indentation and its rate, relaxes at a held depth, and depends on history (of the spot: a tip
+that leaves the surface and comes down more than FRESH_SPOT_MM away meets relaxed material). F >= 0 (no adhesion).
 The lag is the damper acting through the material's own compliance (a Maxwell element with a fast
 relaxation, ~10-20 ms, as in tissue), so the true force is smooth wherever the motion is, instead
 of jumping with every change of the needle's speed. Lateral friction is regularised Coulomb, mu * F opposite the tip's tangential velocity.
@@ -58,6 +61,9 @@ from typing import Any
 import numpy as np
 
 G = 9.80665  # m/s^2
+# out of contact, a tip this far (mm, laterally) from where it last touched meets fresh material:
+# the stress history (Maxwell branches) of the old spot is not the new one's
+FRESH_SPOT_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -171,6 +177,16 @@ def _section(config: Any, name: str) -> Mapping[str, Any]:
     return config[name]
 
 
+def true_tool(tool: Mapping[str, Any], mock: Mapping[str, Any]) -> dict[str, Any]:
+    """The real tool: the needle's geometry from `[tool]` (shared), its mass, centre of mass and
+    sensor mounting rotation from the `[mock]` truth (which the stack never reads)."""
+    out = dict(tool)
+    out["mass_kg"] = float(mock["tool_mass_kg"])
+    out["com_mm"] = [float(x) for x in mock["tool_com_mm"]]
+    out["sensor_rotation_deg"] = [float(x) for x in mock["sensor_rotation_deg"]]
+    return out
+
+
 class World:
     """The needle, the surface and the contact force; thread-safe providers for the mocks."""
 
@@ -186,7 +202,7 @@ class World:
         history_s: float = 4.0,
     ):
         mock = _section(config, "mock")
-        self.tool = Tool.from_section(_section(config, "tool"))
+        self.tool = Tool.from_section(true_tool(_section(config, "tool"), mock))
         self.pose_at = pose_at
         self.truth = truth
         self.rng = np.random.default_rng(seed)
@@ -220,6 +236,7 @@ class World:
         self._d = 0.0
         self._q = np.zeros(len(self.material.g))
         self._p = 0.0  # the damping force, N (lags k * lam * h * d' by rate_tau_s)
+        self._spot: np.ndarray | None = None  # tip x, y (world mm) where it last touched
         # history: columns t, indentation, tip force (tip frame, 3), wrench (6), tip xy (2)
         cap = int(history_s * self.rate_hz)
         self._cap = max(cap, 64)
@@ -275,6 +292,10 @@ class World:
         h = self._spring(d)
         m = self.material
         q = q_prev.copy()
+        spot = self._spot
+        if d == 0.0 and spot is not None and float(np.hypot(*(tip[:2] - spot))) > FRESH_SPOT_MM:
+            q[:] = 0.0  # out of contact and moved on: the next touch is fresh material
+            p_prev = 0.0
         p = 0.0
         if dt > 0:
             dh = h - h_prev
@@ -335,6 +356,10 @@ class World:
                 state, row = self._step(self._t + self.dt_ns, self._state())
                 self._set_state(state)
                 self._commit(state[0], row)
+                if state[3] > 0.0:
+                    self._spot = state[1][:2].copy()
+                elif not state[4].any():
+                    self._spot = None
 
     def _state(self) -> tuple:
         return (self._t, self._tip, self._h, self._d, self._q, self._p)

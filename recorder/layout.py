@@ -12,7 +12,8 @@ import numpy as np
 SCHEMA = 1
 # 1.1 adds NeXus annotations (NX_class, @default, an NXdata of tip force against time, dimension
 # scales, parsable units, the voxel size) and two derived wrench columns; nothing of 1.0 moved.
-SCHEMA_MINOR = 1
+# 1.2 adds the root attribute `calibration` (ATTRS_ADDED_IN_MINOR).
+SCHEMA_MINOR = 2
 EVENT_DTYPE = np.dtype([("t_ns", "<i8"), ("kind", "S32"), ("detail", "S480")])
 COMPRESSIONS = ("lzf", "gzip", "none", "blosc-lz4", "blosc-zstd")  # blosc-*: needs hdf5plugin
 
@@ -84,6 +85,10 @@ NOTES = {
 
 # Datasets added after 1.0: a file without them is still schema 1 (read as absent).
 ADDED_IN_MINOR = {"force/tip_magnitude": 1, "force/time_s": 1}
+# Root attributes added after 1.0 (a file without one reads as its default). `calibration`: JSON
+# of the calibrations applied to this experiment's config (rig calibrate / rig session
+# --calibrate), one object per calibration with its values and `date_utc`; "{}" when none.
+ATTRS_ADDED_IN_MINOR = {"calibration": 2}
 
 # NeXus classes of the schema-1 groups, and each stream's time axis (its dimension scale).
 NX_CLASS = {

@@ -319,6 +319,18 @@ class Experiment:
         return _text(self.attrs.get("created_utc", ""))
 
     @property
+    def calibration(self) -> dict:
+        """The calibrations that applied to the file (schema 1.2; {} before or when none)."""
+        text = _text(self.attrs.get("calibration", "")) or "{}"
+        try:
+            value = json.loads(text)
+        except ValueError as e:
+            raise ExperimentFileError(
+                self.path, f"attribute calibration is not JSON ({e})", "damaged"
+            ) from None
+        return value if isinstance(value, dict) else {}
+
+    @property
     def config_text(self) -> str:
         return _text(self.attrs.get("rig_config", ""))
 

@@ -8,7 +8,8 @@ buffered, so bad input raises a ValueError naming the field and never reaches th
 
     ExperimentWriter(path, *, session_id, experiment_index, rig_config_text, trajectory_json,
                      software_version, compression="none", flush_interval_s=0.5,
-                     volume_shape=(32, 32, 430), created_utc=None)
+                     volume_shape=(32, 32, 430), created_utc=None, estimator_json=None,
+                     calibration_json=None)   calibration: the applied calibrations, dated
         .append_volume(frame_index, t_ns, t_recv_ns, data)
         .append_label(force, force_vector, valid)       (in step with the volumes)
         .append_wrench(t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip)
@@ -124,6 +125,7 @@ class ExperimentWriter:
         volume_shape: tuple[int, ...] = (32, 32, 430),
         created_utc: str | None = None,
         estimator_json: str | dict | None = None,
+        calibration_json: str | dict | None = None,
     ):
         if compression not in COMPRESSIONS:
             raise WriterError(f"compression = {compression!r}: must be one of {COMPRESSIONS}")
@@ -194,6 +196,9 @@ class ExperimentWriter:
             if estimator_json is not None and not isinstance(estimator_json, str):
                 estimator_json = json.dumps(estimator_json)
             a["estimator"] = estimator_json or "{}"  # model, horizon, checkpoint of /estimate
+            if calibration_json is not None and not isinstance(calibration_json, str):
+                calibration_json = json.dumps(calibration_json)
+            a["calibration"] = calibration_json or "{}"  # layout.ATTRS_ADDED_IN_MINOR
             self._ds: dict[str, h5py.Dataset] = {}
             for name, (dtype, shape, units) in LAYOUT.items():
                 if shape is None:

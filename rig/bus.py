@@ -52,7 +52,7 @@ __all__ = [  # the bus's face; message formats and checks live in rig.messages
     "estimate_header", "event_header", "pose_header", "volume_header", "wrench_header",
 ]  # fmt: skip
 
-TOPICS = ("volume", "wrench", "pose", "event", "estimate")
+TOPICS = ("volume", "wrench", "pose", "event", "estimate", "image")
 PROBE = "_probe"  # connection probe (see connect()); never counted, never returned by recv()
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -28,6 +29,63 @@ from pathlib import Path
 from typing import IO, Any
 
 from rig.devices import SessionError
+
+LAYOUT_ENV = "OCTFORCE_CORE_LAYOUT"  # auto (default), split, estimator or off: see core_layout
+LAYOUTS = ("auto", "split", "estimator", "off")
+
+
+def core_layout(cpus=None, mode: str | None = None) -> dict[str, set[int] | None] | None:
+    """The cores of a session's estimator, and those the session and its other children keep.
+
+    `split`: the estimator the upper half of the usable cores (the last one of 2 or 3), the
+    session, the mock rig and every other child the rest. `estimator`: the estimator its
+    cores, everything else unpinned (it may use every core; the scheduler puts it where the
+    estimator is not). `auto` (the default): `split` from 4 cores on (a rig PC), nothing pinned
+    below: on 2 cores a split leaves the session and the mock rig one core, and a pinned
+    estimator cannot leave a core that other work has taken (measured on this shared 2-core
+    machine: a pinned estimator got 10 % of its core and estimated 4 % of the volumes).
+    `off` or fewer than 2 usable cores: None, nothing pinned. The mode comes from
+    $OCTFORCE_CORE_LAYOUT unless given.
+
+    Why: unpinned, the estimator's computations of several ms are preempted by every wake-up
+    of the receive threads and of the mock's senders (the scheduler favours threads that
+    sleep), so an estimate takes several times its compute in a session; on cores of its own
+    it runs undisturbed and never delays a receive thread (docs/runtime.md, core layout)."""
+    mode = (mode or os.environ.get(LAYOUT_ENV) or "auto").lower()
+    if mode not in LAYOUTS:
+        raise ValueError(f"{LAYOUT_ENV} = {mode!r}: must be one of {', '.join(LAYOUTS)}")
+    if mode == "off":
+        return None
+    if cpus is None:
+        if not hasattr(os, "sched_getaffinity"):
+            return None
+        cpus = os.sched_getaffinity(0)
+    cpus = sorted(cpus)
+    if len(cpus) < 2:
+        return None
+    if mode == "auto" and len(cpus) < 4:
+        return None
+    n_est = max(1, len(cpus) // 2) if len(cpus) >= 4 else 1
+    split = mode in ("split", "auto")
+    return {"estimator": set(cpus[-n_est:]), "session": set(cpus[:-n_est]) if split else None}
+
+
+def pin_process(pid: int, cpus: set[int]) -> list[str]:
+    """Every thread of process `pid` onto `cpus` (threads it starts later inherit it); the
+    failures, as text (a thread that ended meanwhile is none)."""
+    failures = []
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError as e:
+        return [f"pinning process {pid}: {e}"]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:
+            continue
+        except OSError as e:
+            failures.append(f"pinning thread {tid} of process {pid}: {e}")
+    return failures
 
 
 def parent_death_signal() -> Callable[[], Any] | None:
@@ -59,6 +117,8 @@ class Child:
         self.stdin_pipe = stdin_pipe
         self.stop_signal = stop_signal
         self.die_with_parent = die_with_parent
+        self.env: dict[str, str] | None = None  # None: this process's environment
+        self.cpus: set[int] | None = None  # the cores it runs on (None: wherever it may)
         self.proc: subprocess.Popen | None = None
         self.ready: dict | None = None
         self.lines: deque[str] = deque(maxlen=40)  # the last lines of stdout and stderr
@@ -74,7 +134,8 @@ class Child:
             stdin=subprocess.PIPE if self.stdin_pipe else subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,  # read by a thread: a pipe nobody reads would block the child
-            preexec_fn=parent_death_signal() if self.die_with_parent else None,
+            preexec_fn=self._preexec(),
+            env=self.env,
         )
         for stream, ready in ((self.proc.stdout, True), (self.proc.stderr, False)):
             t = threading.Thread(
@@ -98,6 +159,21 @@ class Child:
             self.close()
             raise SessionError(f"{self.name}: its ready line is not JSON: {self._bad_ready!r}")
         return self.ready
+
+    def _preexec(self) -> Callable[[], Any] | None:
+        """Between fork and exec: the parent-death signal and the child's cores (`self.cpus`),
+        so that every thread it ever starts (torch's pool included) inherits them."""
+        death = parent_death_signal() if self.die_with_parent else None
+        cpus = self.cpus
+        if cpus is None:
+            return death
+
+        def hook() -> None:
+            if death is not None:
+                death()
+            os.sched_setaffinity(0, cpus)
+
+        return hook
 
     def _read(self, stream: IO[bytes], ready_line: bool) -> None:
         for raw in stream:
@@ -177,16 +253,32 @@ class EstimatorChild(Child):
         bus_out: str,
         config_path: Path | None = None,
         device: str = "cpu",
+        extra: Sequence[str] = (),
     ):
         cmd = [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(checkpoint),
-               "--bus-in", bus_in, "--bus-out", bus_out, "--device", device]  # fmt: skip
+               "--bus-in", bus_in, "--bus-out", bus_out, "--device", device, *extra]  # fmt: skip
         if config_path is not None:
             cmd += ["--config", str(config_path)]
         super().__init__("the estimator", cmd, stop_signal=signal.SIGINT, die_with_parent=True)
         self.endpoint: str | None = None
+        try:
+            self.layout = core_layout() if device == "cpu" else None
+        except ValueError as e:
+            raise SessionError(f"the estimator: {e}") from None
+        self.cpus = None if self.layout is None else self.layout["estimator"]
 
-    def start(self, timeout_s: float = 60.0) -> str:
-        """Start it and wait for its ready line; returns the endpoint it publishes on."""
+    def start(self, timeout_s: float = 60.0, others: Sequence[int] = ()) -> str:
+        """Start it and wait for its ready line; returns the endpoint it publishes on.
+
+        With a core layout (core_layout) it runs on its own cores; with a split one this
+        process (every thread; those started later inherit it) and the processes `others` (the
+        mock rig: by default every child of this process started before it) move to the rest.
+        """
+        keep = None if self.layout is None else self.layout["session"]
+        if keep is not None:
+            pids = [os.getpid(), *(others or _children_of(os.getpid()))]
+            for pid in pids:
+                self.failures += pin_process(pid, keep)
         ready = super().start(timeout_s)
         endpoint = ready.get("estimate_endpoint")
         if not isinstance(endpoint, str):
@@ -194,6 +286,23 @@ class EstimatorChild(Child):
             raise SessionError(f"the estimator's ready line names no estimate_endpoint: {ready}")
         self.endpoint = endpoint
         return endpoint
+
+
+def _children_of(pid: int) -> list[int]:
+    """The running child processes of `pid`, started by any of its threads (Linux /proc; []
+    elsewhere)."""
+    out: list[int] = []
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+    return out
 
 
 class LslChild(Child):

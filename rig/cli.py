@@ -54,6 +54,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("rig.bench", "run benchmarks and write docs/benchmarks.md"),
     "lsl": ("rig.commands.lsl", "the bus as Lab Streaming Layer outlets (for LabRecorder)"),
     "config": ("rig.commands.config", "show the merged config, its JSON Schema, the default"),
+    "calibrate": ("rig.commands.calibrate", "calibrate the tool, the surface or the OCT latency"),
+    "export": ("rig.commands.export", "export a checkpoint as ONNX or TorchScript"),
+    "study": ("rig.commands.study", "compare models across folds and seeds (the paper's table)"),
 }
 
 OK, FAILURE, USAGE, BAD_FILE, DEVICE, INTERRUPTED = 0, 1, 2, 3, 4, 130

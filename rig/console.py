@@ -4,15 +4,18 @@ Progress(console, plan, limit_n)        a rich bar per experiment, live rates an
 summary_table(results)                  the session summary (rich Table)
 report_limit(console, results, ...)     which stops happened, or that the limit was not reached
 report_failures(console, failures)      what failed without stopping anything (counted)
-terminal_operator(quiet)                the `decide(trip)` of a terminal: asks, y -> user name
+terminal_operator(quiet, page)          the `decide(trip)` of a terminal: asks, y -> user name;
+                                        with `page` (rig.control) the display page may answer
 named_operator(name)                    the `decide(trip)` that clears on behalf of `name`
 """
 
 from __future__ import annotations
 
 import getpass
+import select
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any, TextIO
 
 from rich.console import Console
 from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
@@ -129,14 +132,40 @@ def never_clear(trip: safety.Trip) -> str | None:
     return None
 
 
-def terminal_operator(quiet: bool = False) -> Decide:
+PROMPT = "Latch set. Clear it, retract and go on? [y/N] "
+
+
+def terminal_operator(quiet: bool = False, page: Any = None, stdin: TextIO | None = None) -> Decide:
     """At a terminal, asks whether to clear the latch; the answer "y" clears it as the logged-in
-    user. Without a terminal (or quiet) nobody is asked and the latch stays set."""
+    user. Without a terminal (or quiet) nobody is asked and the latch stays set.
+
+    `page` (a rig.control.ControlEndpoint) lets the display page answer the same question while
+    it is asked (its clear sits behind a confirmation that names the cause); the first answer,
+    terminal or page, wins. Without a terminal the page is not asked either: clearing stays a
+    deliberate act of someone at the rig."""
 
     def decide(trip: safety.Trip) -> str | None:
-        if quiet or not sys.stdin.isatty():
+        inp = sys.stdin if stdin is None else stdin
+        if quiet or not inp.isatty():
             return None
-        answer = input("Latch set. Clear it, retract and go on? [y/N] ").strip().lower()
-        return getpass.getuser() if answer in ("y", "yes") else None
+        if page is None:
+            answer = input(PROMPT).strip().lower()
+            return getpass.getuser() if answer in ("y", "yes") else None
+        return _terminal_or_page(trip, page, inp)
 
     return decide
+
+
+def _terminal_or_page(trip: safety.Trip, page: Any, inp: TextIO, poll_s: float = 0.2) -> str | None:
+    """The terminal prompt and the page's clear at once: whichever answers first."""
+    with page.offer_clear(trip) as offer:
+        print(f"{PROMPT}(or Clear on the display page) ", end="", flush=True)
+        while True:
+            operator = offer.wait(0)
+            if operator is not None:
+                print(f"\ncleared from the display page by {operator}", flush=True)
+                return operator
+            ready, _, _ = select.select([inp], [], [], poll_s)
+            if ready:
+                line = inp.readline()
+                return getpass.getuser() if line.strip().lower() in ("y", "yes") else None

@@ -22,6 +22,11 @@ Page protocol (websocket `/ws`): first a {"type": "snapshot", ...} with the whol
 server started (host monotonic clock); `now` is the server's time at sending. Samples are
 [t, force] pairs; `m0`, `e0`, `p0` give the running index of each list's first sample, so the page
 drops a sample it already holds (one may repeat across a snapshot and the next update).
+Then {"type": "image", ...} (rig.images.page_image) whenever a newer `image` arrived, at most
+`image_hz`: the B-scan through the needle and the depth map, their frame index and age.
+
+The page's STOP and clear do not go through this server: they go to the session's control
+endpoint (rig.control), whose port and token the page's URL carries after `#` (`control_fragment`).
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ import numpy as np
 import zmq
 
 from rig.bus import Message, Subscriber
+from rig.images import IMAGE_HZ, NeedleImage, decode_image, page_image
+from rig.messages import MalformedMessage
 
 LIMIT_KEYS = ("force_limit_n", "estimate_limit_n", "predict_limit_n")
 STATIC = {
@@ -121,6 +128,28 @@ class DisplayState:
         self.client_drops = 0
         self.clients = 0
         self.refused = 0  # requests refused for their Host or Origin (DisplayServer)
+        self.image: NeedleImage | None = None  # the newest `image` (B-scan, depth map)
+        self.images = 0
+        self.bad_images = 0
+
+    def set_image(self, msg: Message) -> None:
+        """Take an `image` message (the bus thread); one that breaks the format is counted."""
+        try:
+            img = decode_image(msg)
+        except (MalformedMessage, KeyError, TypeError, ValueError):
+            with self._lock:
+                self.bad_images += 1
+            return
+        with self._lock:
+            self.image = img
+            self.images += 1
+
+    def image_message(self, now_ns: int | None = None) -> tuple[int, dict | None]:
+        """(how many images so far, the newest as the page's message or None)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        with self._lock:
+            img, n = self.image, self.images
+        return n, None if img is None else page_image(img, self.epoch_ns, now)
 
     def _t(self, t_ns: int) -> float:
         return (int(t_ns) - self.epoch_ns) / 1e9
@@ -197,7 +226,7 @@ class DisplayState:
         if lat.size:
             p50, p99 = np.percentile(lat, [50, 99]) / 1e6
             latency = {"last": round(lat[-1] / 1e6, 2), "p50": round(p50, 2), "p99": round(p99, 2)}
-        topics = ("wrench", "estimate", "event", "volume")
+        topics = ("wrench", "estimate", "event", "volume", "image")
         return {
             "now": round(self._t(now), 4),
             "window_s": self.window_s,
@@ -217,6 +246,14 @@ class DisplayState:
                 "client_drops": self.client_drops,
                 "clients": self.clients,
                 "refused": self.refused,
+                "image": {
+                    "count": self.images,
+                    "bad": self.bad_images,
+                    "frame_index": None if self.image is None else self.image.frame_index,
+                    "age_s": None
+                    if self.image is None
+                    else round((now - self.image.t_ns) / 1e9, 3),
+                },
             },
             "last": {
                 "measured": self.measured.last(),
@@ -257,13 +294,24 @@ class DisplayState:
 class BusFeed:
     """A thread that applies bus messages to a DisplayState (closed with close())."""
 
-    def __init__(self, state: DisplayState, bus: str, estimates: str | None, volumes: bool = False):
+    def __init__(
+        self,
+        state: DisplayState,
+        bus: str,
+        estimates: str | None,
+        volumes: bool = False,
+        images: bool = True,
+    ):
         self.state = state
         topics = ["wrench", "event"] + (["volume"] if volumes else [])
         # decode=False: the display reads headers only, so payloads are never turned into arrays
         self.subs = [Subscriber(bus, topics, hwm=5000, decode=False)]
         if estimates:
             self.subs.append(Subscriber(estimates, ["estimate"], hwm=2000, decode=False))
+        # the images (~27 KB, 10 Hz) on their own socket, decoded: only the newest is kept
+        self.images = Subscriber(bus, ["image"], hwm=8) if images else None
+        if self.images is not None:
+            self.subs.append(self.images)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="display-bus", daemon=True)
 
@@ -279,7 +327,14 @@ class BusFeed:
             ready = dict(poller.poll(50))
             for s in self.subs:
                 if s.socket in ready:
-                    for msg in s.drain(limit=5000):
+                    msgs = s.drain(limit=5000)
+                    if s is self.images:
+                        if msgs:
+                            self.state.set_image(msgs[-1])
+                        for msg in msgs:
+                            self.state.apply(msg)  # counted in the rates, not drawn
+                        continue
+                    for msg in msgs:
                         self.state.apply(msg)
             gaps: dict[str, int] = {}
             for s in self.subs:
@@ -347,12 +402,17 @@ class DisplayServer:
         volumes: bool = False,
         oct_rate_hz: float = 60.0,
         max_client_buffer: int = 1 << 20,
+        images: bool = True,
+        image_hz: float = IMAGE_HZ,
     ):
         limits = dict(zip(LIMIT_KEYS, (force_limit, estimate_limit, predict_limit), strict=True))
         self.state = DisplayState(window_s, limits, oct_rate_hz)
         self.bus, self.estimates, self.volumes = bus, estimates, volumes
         self.host, self.port = host, int(port)
         self.update_hz = float(update_hz)
+        self.images, self.image_hz = bool(images), float(image_hz)
+        self.images_sent = 0
+        self.bound_port: int | None = None  # the real port once started
         self.max_client_buffer = int(max_client_buffer)
         self.updates_sent = 0
         self.refused = 0  # requests refused for their Host or Origin
@@ -366,7 +426,9 @@ class DisplayServer:
         self.url: str | None = None
 
     def start(self) -> str:
-        self._feed = BusFeed(self.state, self.bus, self.estimates, self.volumes).start()
+        self._feed = BusFeed(
+            self.state, self.bus, self.estimates, self.volumes, images=self.images
+        ).start()
         self._thread = threading.Thread(target=self._serve_thread, name="display-http", daemon=True)
         self._thread.start()
         if not self._ready.wait(10) or self._error is not None:
@@ -416,6 +478,9 @@ class DisplayServer:
 
     async def _handler(self, connection) -> None:
         await connection.send(json.dumps(self.state.snapshot()))
+        _, image = self.state.image_message()
+        if image is not None:
+            await connection.send(json.dumps(image, separators=(",", ":")))
         async for _ in connection:  # the page sends nothing we need; wait for it to leave
             pass
 
@@ -433,10 +498,14 @@ class DisplayServer:
         ) as server:
             port = server.sockets[0].getsockname()[1]
             self._hosts = allowed_hosts(self.host, port)
+            self.bound_port = port
             shown = f"[{self.host}]" if ":" in self.host else self.host
             self.url = f"http://{shown}:{port}/"
             self._ready.set()
             period = 1.0 / self.update_hz
+            # at most image_hz (0.8 of the period: an image that comes a little early still goes)
+            image_period_ns = int(0.8e9 / self.image_hz) if self.image_hz > 0 else None
+            images_seen, next_image_ns = 0, 0
             while not self._closing.is_set():
                 try:
                     await asyncio.wait_for(self._closing.wait(), timeout=period)
@@ -455,6 +524,13 @@ class DisplayServer:
                         ok.append(c)
                 broadcast(ok, json.dumps(update, separators=(",", ":")))
                 self.updates_sent += 1
+                now = time.monotonic_ns()
+                if image_period_ns is not None and now >= next_image_ns:
+                    n, image = self.state.image_message(now)
+                    if image is not None and n != images_seen:
+                        images_seen, next_image_ns = n, now + image_period_ns
+                        broadcast(ok, json.dumps(image, separators=(",", ":")))
+                        self.images_sent += 1
 
     def wait_connected(self, publisher, timeout_s: float = 5.0) -> None:
         """Block until the bus thread receives from `publisher` (tests, embedding sessions)."""

@@ -89,6 +89,13 @@ def render_tui(snap: Mapping[str, Any], width: int = 100):
             else "none yet"
         ),
     )
+    img = h.get("image") or {}
+    if img.get("count"):
+        health.add_row(
+            "oct image",
+            f"frame {img['frame_index']}, age {img['age_s'] * 1000:.0f} ms, {img['count']} images"
+            " (the pictures are on the web page)",
+        )
     return Group(banner, table, Panel(health, title="stream health"))
 
 

@@ -10,7 +10,10 @@ Each callback runs in the thread that produced the sample (a driver's receive th
 executor's for poses) and never blocks: the recorder's puts and the PUB socket both drop and
 count rather than wait. A sample's path: wrench -> (safety check) -> on_wrench -> rates, tare
 and contact windows, recorder, bus `wrench`; volume -> (watchdog) -> on_volume -> rate,
-recorder, bus `volume`. A bus event that cannot be published is counted in `failures`.
+recorder, bus `volume`, and about every 1/image_hz s the display's picture of it, bus `image`
+(rig.images: the B-scan through the needle and the depth map, ~0.3 ms to compute; a failure is
+counted in `image_errors`, never raised into the grabber). A bus event that cannot be published is
+counted in `failures`.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from drivers.ftsensor import WrenchSample
 from drivers.oct import Volume
 from rig import bus
 from rig.devices import RigDevices
+from rig.images import IMAGE_HZ, encode_image
 from rig.safety import Trip
 
 
@@ -60,8 +64,19 @@ class Rate:
 class StreamFanout:
     """Recorder, bus and rates for every stream; also the tare and contact windows."""
 
-    def __init__(self, publisher: bus.Publisher | None = None, contact_window: int = 10):
+    def __init__(
+        self,
+        publisher: bus.Publisher | None = None,
+        contact_window: int = 10,
+        image_hz: float = IMAGE_HZ,
+    ):
         self.publisher = publisher
+        # the display's picture of the newest volume at a reduced rate (0: none)
+        self._image_period_ns = int(1e9 / image_hz) if image_hz > 0 else 0
+        self._next_image_ns = 0
+        self.images = 0
+        self.image_errors = 0
+        self.last_image_error: Exception | None = None
         self.recorder: RecorderSink | None = None  # the open experiment's, None between them
         self.wrench_rate = Rate()
         self.volume_rate = Rate()
@@ -109,6 +124,21 @@ class StreamFanout:
         pub = self.publisher
         if pub is not None:
             pub.publish("volume", bus.volume_header(vol.frame_index, vol.t_ns), vol.data)
+            if self._image_period_ns:
+                self._publish_image(pub, vol)
+
+    def _publish_image(self, pub: bus.Publisher, vol: Volume) -> None:
+        now = time.monotonic_ns()
+        if now < self._next_image_ns:
+            return
+        self._next_image_ns = now + self._image_period_ns
+        try:
+            header, payload = encode_image(vol.frame_index, vol.t_ns, vol.data)
+            pub.publish("image", header, payload)
+            self.images += 1
+        except Exception as e:  # a viewer's picture never stops the volume stream
+            self.image_errors += 1
+            self.last_image_error = e
 
     def on_oct_event(self, kind: str, detail: str) -> None:
         now = time.monotonic_ns()

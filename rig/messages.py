@@ -42,6 +42,7 @@ PARTS: dict[str, tuple[int, ...]] = {
     "pose": (2, 3),
     "event": (2,),
     "estimate": (2,),
+    "image": (3,),
 }
 MAX_HEADER_BYTES = 64 * 1024
 MAX_NDIM = 8
@@ -108,6 +109,34 @@ def _check_fields(topic: str, header: dict) -> None:
         _number_field(header, "force_n")
     elif topic == "event":
         _str_field(header, "kind")
+    elif topic == "image":
+        _int_field(header, "frame_index", 0)
+        _int_field(header, "needle_y", 0)
+        _int_field(header, "bscan_width", 1)
+        if "dip_samples" in header:
+            _number_field(header, "dip_samples")
+
+
+MAX_IMAGE_VALUES = 1 << 20  # nx * (nz + ny) of an image (the rig's: 32 * (430 + 32))
+
+
+def _check_image(header: dict, dtype: np.dtype, shape: tuple[int, ...]) -> None:
+    """An image payload: uint16 (x, B-scan depth + depth map y), its needle row within y."""
+    if dtype != np.dtype("<u2"):
+        raise MalformedMessage("dtype", f"image dtype {dtype.str}: must be <u2")
+    if len(shape) != 2 or not 0 < math.prod(shape) <= MAX_IMAGE_VALUES:
+        raise MalformedMessage(
+            "shape", f"image shape {list(shape)}: must be 2-D with 1..{MAX_IMAGE_VALUES} values"
+        )
+    w, y = header["bscan_width"], header["needle_y"]
+    if not w < shape[1]:
+        raise MalformedMessage(
+            "field", f"image bscan_width = {w}: must be < the payload's {shape[1]} columns"
+        )
+    if not y < shape[1] - w:
+        raise MalformedMessage(
+            "field", f"image needle_y = {y}: must be < the depth map's {shape[1] - w} rows"
+        )
 
 
 def _payload_spec(header: dict) -> tuple[np.dtype, tuple[int, ...]]:
@@ -170,6 +199,8 @@ def decode_message(
             raise MalformedMessage("parts", "header names a payload (dtype, shape) that is absent")
         return Message(topic, header, None)
     dtype, shape = _payload_spec(header)
+    if topic == "image":
+        _check_image(header, dtype, shape)
     want = (expect or {}).get(topic)
     if want is not None:
         want_shape, want_dtype = tuple(want[0]), np.dtype(want[1])

@@ -70,6 +70,11 @@ def rotation(u: float, v: float, w: float) -> np.ndarray:
     return pi_rotation((u, v, w))
 
 
+def surface_normal(tilt_deg: Sequence[float]) -> np.ndarray:
+    """The surface's upward normal for a tilt about X, then Y (degrees; as the mock world's)."""
+    return rotation(float(tilt_deg[0]), float(tilt_deg[1]), 0.0) @ np.array([0.0, 0.0, 1.0])
+
+
 class ToolGeometry:
     """Where the needle tip is for a platform pose, and the pose that puts it somewhere."""
 
@@ -146,9 +151,20 @@ class Procedure:
         self.has_sensor = devices.sensor is not None
         self.geometry = ToolGeometry(cfg["tool"])
         self.reference_tip: np.ndarray | None = None
+        self.normal = surface_normal(cfg["session"]["surface_tilt_deg"])
+        self.calibration: dict = {}  # rig.calibrate's results in force (file attributes)
         self.failure: str | None = None  # the device failure that ended the session
         self.interrupted = False
         self._surface_found = False
+
+    def reconfigure(self, cfg: Config, calibration: dict | None = None) -> None:
+        """A calibrated config (rig.calibrate.steps.run_calibrations) before prepare(): the tool
+        geometry, the surface and its tilt from it, and the calibrations for the files."""
+        self.cfg = cfg
+        self.geometry = ToolGeometry(cfg["tool"])
+        self.normal = surface_normal(cfg["session"]["surface_tilt_deg"])
+        if calibration:
+            self.calibration = {**self.calibration, **calibration}
 
     # ------------------------------------------------------------------ motion helpers
     def check_latch(self, what: str) -> None:
@@ -172,27 +188,61 @@ class Procedure:
             self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
 
     # ------------------------------------------------------------------ steps
-    def prepare(self) -> None:
-        """Reference, servo, full speed; the expected contact point (untilted)."""
+    def prepare(self, reference: bool = True) -> None:
+        """Reference (unless a calibration just did), servo, full speed; the expected contact
+        point and the surface's normal."""
         hx, cfg = self.hexapod, self.cfg
-        self.say("hexapod: referencing")
         hx.servo(True)
-        hx.reference(cfg["hexapod"]["reference_timeout_s"])
+        if reference:
+            self.say("hexapod: referencing")
+            hx.reference(cfg["hexapod"]["reference_timeout_s"])
         hx.set_velocity(cfg["hexapod"]["max_velocity"])
         s = cfg["session"]
         start = np.zeros(6)
         start[2] = s["surface_z_mm"]
         self.reference_tip = self.geometry.tip(start)
+        self.normal = surface_normal(s["surface_tilt_deg"])
         self.say(f"hexapod: moving {s['approach_height_mm']} mm above the expected surface")
+
+    def surface_point(self, dx_mm: float, dy_mm: float) -> np.ndarray:
+        """The expected surface (session.surface_z_mm, tilted by session.surface_tilt_deg)
+        at a lateral offset from the reference tip position."""
+        target = self.reference_tip.copy()
+        target[0] += dx_mm
+        target[1] += dy_mm
+        n = self.normal
+        target[2] -= (n[0] * dx_mm + n[1] * dy_mm) / n[2]
+        return target
+
+    def pose_above_point(self, dx_mm: float, dy_mm: float, orientation, height_mm: float):
+        """The pose that puts the tip height_mm back along the needle from the expected surface
+        at that lateral offset."""
+        up = -self.geometry.needle_world(orientation)
+        target = self.surface_point(dx_mm, dy_mm) + height_mm * up
+        return self.geometry.pose_for_tip(target, orientation)
 
     def pose_above(self, plan: ExperimentPlan) -> np.ndarray:
         """approach_height_mm above the surface, at the plan's orientation and ROI offset."""
-        target = self.reference_tip.copy()
-        target[0] += plan.roi_offset_mm[0]
-        target[1] += plan.roi_offset_mm[1]
-        up = -self.geometry.needle_world(plan.orientation_deg)
-        target += self.cfg["session"]["approach_height_mm"] * up
-        return self.geometry.pose_for_tip(target, plan.orientation_deg)
+        dx, dy = plan.roi_offset_mm
+        h = self.cfg["session"]["approach_height_mm"]
+        return self.pose_above_point(dx, dy, plan.orientation_deg, h)
+
+    def depth_scale(self, orientation) -> float:
+        """Travel along the needle per mm of depth along the surface normal (>= 1)."""
+        cos = float(-self.normal @ self.geometry.needle_world(orientation))
+        if not cos > 0.1:
+            raise SessionError(
+                f"the needle at UVW {list(orientation)} deg is {np.degrees(np.arccos(cos)):.0f} "
+                "deg from the surface normal (session.surface_tilt_deg): more than 84 deg"
+            )
+        return 1.0 / cos
+
+    def found_surface(self, contact: np.ndarray) -> None:
+        """Later approaches start just above the surface found at this contact pose."""
+        tip = self.geometry.tip(contact)
+        d = tip[:2] - self.reference_tip[:2]
+        n = self.normal
+        self.reference_tip[2] = tip[2] + (n[0] * d[0] + n[1] * d[1]) / n[2]
 
     def tare(self, pose: Sequence[float]) -> np.ndarray | None:
         """Bias out of contact: mean raw SI wrench minus the tool gravity at this pose."""
@@ -208,23 +258,30 @@ class Procedure:
         chain.set_pose(pose)
         return bias
 
-    def find_contact(self, above: np.ndarray, orientation: Sequence[float]) -> np.ndarray:
-        """Slow approach along the needle until the tip force passes the contact threshold."""
+    def find_contact(
+        self,
+        above: np.ndarray,
+        orientation: Sequence[float],
+        threshold_n: float | None = None,
+    ) -> np.ndarray:
+        """Slow approach along the needle until the tip force passes the contact threshold
+        (session.contact_threshold_n, or `threshold_n`)."""
         s = self.cfg["session"]
         hx = self.hexapod
         direction = self.geometry.needle_world(orientation)
         if not self.has_sensor:
             return self._contact_at_surface(above, direction)
+        travel, edge = self.search_travel(above, direction)
         end = above.copy()
-        end[:3] += s["max_approach_mm"] * direction
+        end[:3] += travel * direction
         recent = self.fanout.recent_tips
         recent.clear()
         hx.set_velocity(s["approach_speed"])
         try:
             self.check_latch("approach")
             hx.move(list(map(float, end)))
-            t_end = time.monotonic() + s["max_approach_mm"] / s["approach_speed"] + 5.0
-            threshold = s["contact_threshold_n"]
+            t_end = time.monotonic() + travel / s["approach_speed"] + 5.0
+            threshold = s["contact_threshold_n"] if threshold_n is None else threshold_n
             while True:
                 self.check_latch("approach")
                 window = list(recent)
@@ -235,9 +292,14 @@ class Procedure:
                 if time.monotonic() > t_end or (
                     not hx.is_moving() and time.monotonic() > t_end - 5.0
                 ):
+                    within = (
+                        f"{travel:.3f} mm, at the hexapod's workspace {edge}"
+                        if edge
+                        else f"session.max_approach_mm = {s['max_approach_mm']} mm"
+                    )
                     raise SessionError(
-                        f"no contact within session.max_approach_mm = {s['max_approach_mm']} mm "
-                        f"(tip force stayed below session.contact_threshold_n = {threshold} N)"
+                        f"no contact within {within} (tip force stayed below "
+                        f"session.contact_threshold_n = {threshold} N)"
                     )
                 time.sleep(0.002)
             deadline = time.monotonic() + 5.0
@@ -247,6 +309,29 @@ class Procedure:
         finally:
             self._full_speed_unless_tripped()
         return contact
+
+    def search_travel(self, above: np.ndarray, direction: np.ndarray) -> tuple[float, str]:
+        """How far the contact search may go along the needle: session.max_approach_mm, or less
+        where the workspace ends first (then also which limit), so that the search's one MOV is
+        never refused for a far end the tip would only reach without contact."""
+        travel, edge = float(self.cfg["session"]["max_approach_mm"]), ""
+        lo, hi = (np.asarray(tuple(p), float) for p in self.hexapod.limits())
+        for i, axis in enumerate("XYZ"):
+            d = float(direction[i])
+            if abs(d) < 1e-12:
+                continue
+            room = (above[i] - lo[i]) / -d if d < 0 else (hi[i] - above[i]) / d
+            room -= 1e-6  # stay inside the (inclusive) limit after rounding
+            if room < travel:
+                travel, edge = (
+                    room,
+                    f"{'min' if d < 0 else 'max'} {axis} = {lo[i] if d < 0 else hi[i]:g} mm",
+                )
+        if not travel > 0:
+            raise SessionError(
+                f"the contact search starts at the hexapod's workspace {edge}: no room to approach"
+            )
+        return travel, edge
 
     def _contact_at_surface(self, above: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """No sensor, no search by force: the tip goes, slowly, to the configured surface."""
@@ -269,15 +354,16 @@ class Procedure:
         cfg = self.cfg
         rate = cfg["hexapod"]["command_rate_hz"]
         axis = self.geometry.needle_world(plan.orientation_deg)
+        k = self.depth_scale(plan.orientation_deg)  # the plan's depths are along the normal
         if plan.kind == "sine":
             traj = tr.sine(
-                start, axis, amplitude_mm=plan.amplitude_mm, freq_hz=plan.frequency_hz,
-                duration_s=plan.duration_s, rate_hz=rate, offset_mm=plan.offset_mm,
+                start, axis, amplitude_mm=k * plan.amplitude_mm, freq_hz=plan.frequency_hz,
+                duration_s=plan.duration_s, rate_hz=rate, offset_mm=k * plan.offset_mm,
                 phase_rad=plan.phase_rad,
             )  # fmt: skip
         else:
             traj = tr.spline(
-                start, axis, d0_mm=0.0, dmax_mm=plan.depth_mm, knot_s=plan.knot_s,
+                start, axis, d0_mm=0.0, dmax_mm=k * plan.depth_mm, knot_s=plan.knot_s,
                 duration_s=plan.duration_s, rate_hz=rate, seed=plan.spline_seed,
             )  # fmt: skip
         lo, hi = self.hexapod.limits()
@@ -307,6 +393,7 @@ class Procedure:
             volume_shape=tuple(cfg["oct"]["shape"]),
             created_utc=_dt.datetime.now(_dt.UTC).isoformat(),
             estimator_json=self.estimator_info or None,
+            calibration_json=self.calibration or None,
         )
         return Recorder(
             writer,
@@ -325,7 +412,7 @@ class Procedure:
         self.tare(above)
         contact = self.find_contact(above, plan.orientation_deg)
         if not self._surface_found:  # later approaches start just above the real surface
-            self.reference_tip[2] = self.geometry.tip(contact)[2]
+            self.found_surface(contact)
             self._surface_found = True
         traj = self.trajectory(plan, contact)
         path = self.out_dir / f"exp-{plan.index:03d}.h5"
@@ -333,6 +420,8 @@ class Procedure:
             "plan": plan.to_dict(),
             "contact_pose": contact.tolist(),
             "contact": "force threshold" if self.has_sensor else "configured surface (no sensor)",
+            # the plan's depths are along the surface normal: travel along the needle is x this
+            "depth_scale": self.depth_scale(plan.orientation_deg),
             **json.loads(traj.to_json()),
         }
         rec = self._open_recorder(plan, path, meta)

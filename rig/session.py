@@ -22,7 +22,7 @@ import datetime as _dt
 import json
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,6 +79,7 @@ class SessionOptions:
     demo_stop: bool = False  # with mock: the last experiment to depth_max_mm, past the limit
     lsl: bool = False  # run `rig lsl` beside the session (its bus as LSL outlets)
     lsl_wait_s: float | None = None  # with lsl: wait for an LSL inlet before any motion
+    calibrate: tuple[str, ...] = ()  # rig.calibrate steps before the first experiment
 
 
 class Session:
@@ -106,6 +107,7 @@ class Session:
         require_estimates: bool | None = None,
         estimator_info: dict | None = None,
         on_connected: Callable[[Session], Any] | None = None,
+        calibrate: Sequence[str] = (),
     ):
         self.cfg = cfg
         self.plans = plans
@@ -122,6 +124,7 @@ class Session:
         # after the devices are open and identified, before the `identity` event and any motion
         # (rig session --lsl starts its bridge here, with the devices' identities)
         self.on_connected = on_connected
+        self.calibrate = tuple(calibrate)
         self.listen_bus = listen_bus
         s = cfg["safety"]
         self.has_sensor = bool(cfg["session"]["force_sensor"])
@@ -192,6 +195,9 @@ class Session:
     def failures(self) -> list[str]:
         """What failed without stopping the session (counted, reported in the summary)."""
         out = list(self.fanout.failures)
+        if self.fanout.image_errors:
+            out.append(f"display images: {self.fanout.image_errors} not made (last: "
+                       f"{self.fanout.last_image_error!r})")  # fmt: skip
         if self.devices is not None:
             out += self.devices.failures
         return out
@@ -293,7 +299,15 @@ class Session:
         try:
             self.connect()
             proc = self.procedure
-            proc.prepare()
+            if self.calibrate:  # before the first experiment, on the armed safety path
+                from rig.calibrate.steps import run_calibrations
+
+                self.say(f"calibrating: {', '.join(self.calibrate)}")
+                self.cfg, cal = run_calibrations(
+                    self.cfg, self.devices, self.safety, self.calibrate, self.say, self.fanout
+                )
+                proc.reconfigure(self.cfg, cal["attrs"])
+            proc.prepare(reference=not self.calibrate)  # a calibration has just referenced
             for i, plan in enumerate(self.plans):
                 self.say(f"experiment {plan.index}: {describe(plan)}")
                 progress = progress_factory(plan) if progress_factory else None

@@ -19,13 +19,11 @@ key nothing reads), run `rig config --write-default`.
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from dataclasses import Field, dataclass, field, fields
 from typing import Any, NamedTuple
 
 from rig.rules import (
-    DAY_NS,
     DEVICE_PORT,
     FORCE_LIMIT,
     PORT,
@@ -41,46 +39,8 @@ from rig.rules import (
     positive,
     unit_vector,
 )
-
-
-def setting(default: Any, doc: str, unit: str = "", rule: Rule | None = None) -> Any:
-    """A declared key: its default, one-line meaning, unit and rule (see the module docstring)."""
-    meta = {"doc": doc, "unit": unit, "rule": rule}
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-class _ReadOnlyMapping(Mapping):
-    """Field access by name as a read-only mapping (for a frozen dataclass)."""
-
-    def __getitem__(self, key: str) -> Any:
-        if isinstance(key, str) and key in self._names():
-            return getattr(self, key)
-        raise KeyError(key)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names())
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-    @classmethod
-    def _names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
-
-    def to_dict(self) -> dict:
-        return {
-            k: v.to_dict() if isinstance(v, _ReadOnlyMapping) else copy.deepcopy(v)
-            for k, v in self.items()
-        }
-
-
-class SectionBase(_ReadOnlyMapping):
-    """One `[section]`: typed attributes, and a read-only mapping of its keys."""
-
-
-# --- the sections -------------------------------------------------------------------------------
+from rig.settings_base import SectionBase, _ReadOnlyMapping, setting
+from rig.settings_mock import Mock
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,6 +292,13 @@ class Session(SectionBase):
         "mm",
         between(-100, 100),
     )
+    surface_tilt_deg: list[float] = setting(
+        [0.0, 0.0],
+        "surface normal tilt about X, then Y (`rig calibrate surface`): the approach follows the "
+        "plane and depths are measured along its normal",
+        "deg",
+        length(2, between(-45, 45)),
+    )
     approach_height_mm: float = setting(
         1.5, "start this far above the expected surface along the needle", "mm", positive(50)
     )
@@ -454,48 +421,59 @@ class Serve(SectionBase):
 
 
 @dataclass(frozen=True, eq=False)
-class Mock(SectionBase):
-    """The simulated world of the mock rig (`rig mock`, `rig session --mock`, the fixture)."""
+class Calibrate(SectionBase):
+    """`rig calibrate tool|surface|latency` (and `rig session --calibrate`): poses and timing."""
 
-    host: str = setting("127.0.0.1", "address the mock servers bind", rule=host())
-    seed: int = setting(1, "the world's random seed", rule=between(0, (1 << 32) - 1))
-    material: str = setting("phantom", '"phantom" or "tissue"', rule=one_of("phantom", "tissue"))
-    surface_z_mm: float = setting(
-        -12.0, "platform Z at which the tip touches the surface (untilted)", "mm",
-        between(-100, 100),
+    tool_poses: int = setting(
+        16, "tool: orientations visited (spread over +-tool_range_deg)", rule=between(6, 500)
+    )
+    tool_range_deg: list[float] = setting(
+        [9.0, 9.0, 9.0], "tool: U V W spread of the orientations, +-, inside the workspace",
+        "deg", length(3, between(0, 90)),
     )  # fmt: skip
-    surface_tilt_deg: list[float] = setting(
-        [0.0, 0.0], "surface normal tilt about X, then Y", "deg", length(2, between(-45, 45))
-    )
-    clock_offset_ns: list[int] = setting(
-        [1500000000, -800000000],
-        "Net F/T, OCT device clocks against the host",
-        "ns",
-        length(2, between(-DAY_NS, DAY_NS)),
-    )
-    clock_drift_ppm: list[float] = setting(
-        [100.0, -100.0], "Net F/T, OCT device clock drift", "ppm", length(2, between(-1000, 1000))
-    )
-    jitter_ns: int = setting(1000000, "transport jitter, +-", "ns", non_negative(100_000_000))
-    hexapod_velocity: float = setting(10.0, "mock VLS at power-up", "mm/s", positive(50))
-    reference_time_s: float = setting(0.5, "time the mock takes to reference", "s",
-                                      non_negative(600))  # fmt: skip
-    netft_noise_n: float = setting(0.003, "sensor noise, per force axis", "N", non_negative(10))
-    netft_counts_per_force: int = setting(
-        1000000, "counts per N the mock box serves", "counts", positive()
-    )
-    netft_counts_per_torque: int = setting(
-        1000000, "counts per N-m the mock box serves", "counts", positive()
-    )
-    oct_rate_hz: float = setting(60.0, "mock OCT volume rate", "Hz", positive(10000))
-    world_rate_hz: float = setting(
-        1000.0, "the world's integration (and truth /tip) rate, >= 1 kHz", "Hz",
-        between(1000, 20000),
+    tool_height_mm: float = setting(
+        5.0, "tool: tip this far above the expected surface along the needle (in air)", "mm",
+        positive(50),
     )  # fmt: skip
-    netft_drift_n: float = setting(
-        0.001, "slow sensor drift amplitude per force axis (periods 2-10 min)", "N",
-        non_negative(1),
+    settle_s: float = setting(
+        0.3, "wait after each move before averaging (tool, surface)", "s", non_negative(60)
+    )
+    average_s: float = setting(
+        3.0, "tool: wrench averaged at each pose (the rotation's precision grows with it)", "s",
+        positive(60),
     )  # fmt: skip
+    tool_reference_every: int = setting(
+        4, "tool: back to the reference orientation after this many poses (the sensor's drift "
+        "is fitted, linear between these visits); 0: never (a constant bias)", rule=between(0, 100),
+    )  # fmt: skip
+    max_condition: float = setting(
+        1000.0, "tool: refuse orientations whose fit has a larger condition number",
+        rule=positive(1e12),
+    )  # fmt: skip
+    residual_ratio: float = setting(
+        4.0, "tool: refuse a fit whose residual RMS passes this many times the noise of one "
+        "pose's mean", rule=positive(1000),
+    )  # fmt: skip
+    surface_points: int = setting(
+        7, "surface: probed points, the centre and the rest on a circle", rule=between(5, 100)
+    )
+    surface_radius_mm: float = setting(
+        1.4,
+        "surface: circle radius, inside the OCT field of view (the larger, the better the tilt)",
+        "mm",
+        positive(50),
+    )
+    latency_amplitude_mm: float = setting(
+        0.3, "latency: sine amplitude along the needle", "mm", positive(5)
+    )
+    latency_depth_mm: float = setting(
+        0.8, "latency: the sine's centre, this far past contact (> amplitude)", "mm", positive(20)
+    )
+    latency_freq_hz: float = setting(0.5, "latency: sine frequency", "Hz", positive(10))
+    latency_duration_s: float = setting(8.0, "latency: sine duration", "s", positive(600))
+    latency_max_lag_ms: float = setting(
+        40.0, "latency: largest offset searched, +-", "ms", positive(1000)
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -513,6 +491,7 @@ class Settings(_ReadOnlyMapping):
     display: Display = field(default_factory=Display)
     serve: Serve = field(default_factory=Serve)
     mock: Mock = field(default_factory=Mock)
+    calibrate: Calibrate = field(default_factory=Calibrate)
 
 
 SECTIONS: dict[str, type[SectionBase]] = {f.name: f.default_factory for f in fields(Settings)}

@@ -17,6 +17,30 @@ FAST = {"session": {"approach_height_mm": 0.3, "approach_speed": 1.0}}
 NO_LIMIT = {"safety": {"force_limit_n": 8.0}}
 
 
+def believed_truth(cfg=None) -> dict:
+    """`[mock]` overrides that make the world's hidden truth what the stack believes (its
+    `[tool]`, `[session]` surface and `[oct]` latency): for tests of something else than the
+    calibration, which compare the files with the truth within the sensor's noise."""
+    from rig.config import load
+
+    cfg = load() if cfg is None else cfg
+    t, s = cfg["tool"], cfg["session"]
+    return {
+        "mock": {
+            "tool_mass_kg": t["mass_kg"],
+            "tool_com_mm": list(t["com_mm"]),
+            "sensor_rotation_deg": list(t["sensor_rotation_deg"]),
+            "surface_z_mm": s["surface_z_mm"],
+            "surface_tilt_deg": list(s["surface_tilt_deg"]),
+            "oct_latency_ns": -cfg["oct"]["latency_offset_ns"],
+        }
+    }
+
+
+# the default stack's beliefs as the mock's truth
+BELIEVED = believed_truth()
+
+
 def merged(*parts: dict) -> dict:
     out: dict = {}
     for p in parts:
@@ -69,20 +93,24 @@ def interp_rows(t_query: np.ndarray, t: np.ndarray, rows: np.ndarray) -> np.ndar
 
 class ChildMockRig:
     """The default mock rig in its own process (what `rig session --mock` runs), with a truth
-    file; the same faces as MockRig that the tests use (config(), cfg, truth_path, close()).
+    file (whose hidden truth is, unless `mock` says otherwise, what the stack believes); the same faces as MockRig that the tests use (config(), cfg, truth_path, close()).
 
     Real devices do not share the session's interpreter: an in-process mock competes for the GIL
     with the session's receive threads and sends late, which would measure the mock, not the
     stack. The synchronisation assertions therefore run against this one.
     """
 
-    def __init__(self, tmp_dir: Path):
+    def __init__(self, tmp_dir: Path, mock: dict | None = None):
+        """`mock`: `[mock]` overrides (default: the truth is what the stack believes)."""
         from rig.children import MockChild
         from rig.config import load
 
         self.truth_path = Path(tmp_dir) / "truth.h5"
         self.cfg = load()
-        self._child = MockChild(None, self.truth_path)
+        values = BELIEVED["mock"] if mock is None else mock
+        config = Path(tmp_dir) / "mock.toml"
+        config.write_text(tomli_w.dumps({"mock": values}))
+        self._child = MockChild(config, self.truth_path)
         self.endpoints = self._child.start()
 
     def config(self):

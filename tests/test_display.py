@@ -11,9 +11,11 @@ import contextlib
 import http.client
 import json
 import os
+import pty
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -266,8 +268,13 @@ class DevTools:
                     raise RuntimeError(f"DevTools {method}: {reply['error']}")
                 return reply["result"]
 
-    def js(self, expression: str):
-        r = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+    def js(self, expression: str, await_promise: bool = False):
+        r = self.call(
+            "Runtime.evaluate",
+            expression=expression,
+            returnByValue=True,
+            awaitPromise=await_promise,
+        )
         if "exceptionDetails" in r:
             raise RuntimeError(f"page error in {expression!r}: {r['exceptionDetails']}")
         return r["result"].get("value")
@@ -426,3 +433,167 @@ def test_page_shows_the_stopped_banner_with_its_cause_and_clears_it(browser, liv
     session.publish("event", bus.event_header("clear", "operator"))
     browser.wait_for(f"{banner}.hidden")
     assert browser.js("document.body.dataset.latch") == "clear"
+
+
+# --- the image panel, and STOP on the page against a mock session -----------------------------
+
+
+def test_page_image_panel_shows_each_new_image_with_its_frame_index(browser, live):
+    from mocks.oct.render import Renderer, Surface
+    from rig.images import encode_image
+
+    server, url, session, _ = live
+    open_page(browser, url)
+    renderer = Renderer()
+    count = "Number(document.getElementById('image-count').textContent)"
+    frame = "Number(document.getElementById('image-frame').textContent)"
+    blank = browser.js("document.getElementById('bscan').toDataURL()")
+    stop = threading.Event()
+
+    def feed():  # a session's images: 10 Hz, the needle going in
+        for i in range(600):
+            vol = renderer.render(Surface(indentation_mm=0.05 * (i % 20), tip_y_mm=0.3))
+            session.publish("image", *encode_image(100 + i, time.monotonic_ns(), vol))
+            if stop.wait(0.1):
+                return
+
+    feeder = threading.Thread(target=feed, name="test-image-feed")
+    feeder.start()
+    try:
+        browser.wait_for(f"{count} >= 2")
+        f1 = browser.js(frame)
+        browser.wait_for(f"{count} >= 5 && {frame} > {f1}")
+    finally:
+        stop.set()
+        feeder.join()
+    assert f1 >= 100 and browser.js(frame) > f1  # the newest frame, advancing
+    assert browser.js("[$('bscan').width, $('bscan').height]") == [32, 430]  # x by depth
+    assert browser.js("document.getElementById('bscan').toDataURL()") != blank  # drawn
+    assert browser.js("document.getElementById('image-age').textContent").endswith(" ms")
+    assert server.images_sent >= 5 and server.state.bad_images == 0
+    # about 10 Hz on the page, never one image per 25 Hz update
+    assert server.images_sent <= server.updates_sent
+
+
+class SessionProcess:
+    """`rig session --mock --display` with a terminal (a pty) as its stdin, so that its operator
+    prompt is asked; its output lines are collected in a thread."""
+
+    def __init__(self, tmp: Path, duration_s: float):
+        import tomli_w
+
+        from tests._session_helpers import FAST, NO_LIMIT, merged
+
+        cfg, port0 = tmp / "rig.toml", "tcp://127.0.0.1:0"
+        ephemeral = {"bus": {"endpoint": port0, "estimate_endpoint": port0}, "display": {"port": 0}}
+        # a loaded 2-core machine can hold a stream back a few hundred ms: only the page stops
+        lenient = {"safety": {"volume_stale_periods": 120, "wrench_stale_periods": 1000}}
+        cfg.write_text(tomli_w.dumps(merged(FAST, NO_LIMIT, ephemeral, lenient)))
+        self.out, self.truth = tmp / "runs", tmp / "truth.h5"
+        cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--display", "--config",
+               str(cfg), "--experiments", "1", "--duration", str(duration_s), "--out",
+               str(self.out), "--truth", str(self.truth), "--session-id", "stop", "--seed", "3"]  # fmt: skip
+        self._master, slave = pty.openpty()
+        self.proc = subprocess.Popen(
+            cmd, stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        os.close(slave)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, name="test-session-out", daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def line(self, prefix: str, timeout_s: float = 90.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while not (found := [x for x in list(self.lines) if x.startswith(prefix)]):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"no {prefix!r} line; output:\n{self.output()}")
+            time.sleep(0.1)
+        return found[0]
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def close(self):
+        self.proc.terminate()  # a no-op once it has exited
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._reader.join(5)
+        os.close(self._master)
+
+
+def test_stop_on_the_page_stops_a_mock_session_and_a_confirmed_clear_answers_its_prompt(
+    browser, tmp_path
+):
+    from mocks.truth import open_truth
+    from recorder import open_experiment
+
+    s = SessionProcess(tmp_path, duration_s=60)
+    try:
+        _stop_and_clear_on_the_page(browser, s)
+        assert s.proc.wait(120) == 0, s.output()
+    except AssertionError as e:
+        raise AssertionError(f"{e}\nsession output:\n{s.output()}") from None
+    finally:
+        s.close()
+    out = s.output()
+    assert "cleared from the display page by" in out, out
+    assert "control: requests refused" in out  # the refusals are reported, not only counted
+    commands = list(open_truth(s.truth)["hexapod/command"])
+    assert "#24" in commands  # the mock hexapod received the immediate stop
+    with open_experiment(s.out / "stop" / "exp-000.h5") as e:
+        assert e.status == "stopped: operator"
+        stops = [d for _, kind, d in e.events if kind == "stop"]
+    assert stops and stops[0].startswith("operator: who: display")
+
+
+def _stop_and_clear_on_the_page(browser: DevTools, s: SessionProcess) -> None:
+    page_url = s.line("display: http").split(" ", 1)[1]
+    assert "#control=" in page_url and "&token=" in page_url
+    control_port = int(page_url.split("#control=", 1)[1].split("&", 1)[0])
+    token = page_url.split("&token=", 1)[1]
+    page_origin = page_url.split("/#", 1)[0]
+    open_page(browser, page_url)
+    assert browser.js("document.getElementById('stop').disabled") is False
+    # the image panel follows the session's volumes
+    count = "Number(document.getElementById('image-count').textContent)"
+    frame = "Number(document.getElementById('image-frame').textContent)"
+    browser.wait_for(f"{count} >= 2", 60)
+    f1 = browser.js(frame)
+    browser.wait_for(f"{frame} > {f1}")
+    s.line("experiment 0:")
+    browser.wait_for("document.getElementById('events').textContent.includes('start')", 60)
+    # refused: the page's own origin without the token, the token from another origin
+    fetch = f"fetch('http://127.0.0.1:{control_port}/stop', {{method: 'POST'}})"
+    assert browser.js(f"{fetch}.then(r => r.status)", await_promise=True) == 403
+    for headers in ({"Origin": "http://evil.example", "X-Rig-Token": token},
+                    {"Origin": page_origin}):  # fmt: skip
+        conn = http.client.HTTPConnection("127.0.0.1", control_port, timeout=5)
+        conn.request("POST", "/stop", body=b"{}", headers=headers)
+        assert conn.getresponse().status == 403, headers
+        conn.close()
+    time.sleep(1.0)
+    assert browser.js("document.body.dataset.latch") == "clear"  # nothing tripped
+    # STOP on the page
+    browser.js("document.getElementById('stop').click()")
+    browser.wait_for("document.body.dataset.latch === 'stopped'")
+    cause = browser.js("document.getElementById('banner-cause').textContent")
+    assert cause.startswith("operator: who: display"), cause
+    browser.wait_for("document.body.dataset.stop === 'sent'")
+    assert "latch is set" in browser.js("document.getElementById('control-state').textContent")
+    # clear on the page, behind a confirmation that names the cause, once the session asks
+    browser.js("window.asked = []; window.confirm = (m) => { window.asked.push(m); return true; }")
+    deadline = time.monotonic() + 60
+    while browser.js("document.body.dataset.stop") != "cleared":
+        assert time.monotonic() < deadline, s.output()
+        browser.js("document.getElementById('clear').click()")
+        time.sleep(0.5)
+    asked = browser.js("window.asked")
+    assert len(asked) == 1 and 'Clear the stop "operator: who: display' in asked[0]
+    browser.wait_for("document.body.dataset.latch === 'clear'", 30)

@@ -11,7 +11,7 @@ from _recorder_helpers import make_writer
 from nexusformat.nexus import nxload
 
 from recorder import open_experiment
-from recorder.layout import ADDED_IN_MINOR, LAYOUT
+from recorder.layout import ADDED_IN_MINOR, LAYOUT, SCHEMA_MINOR
 from rig.config import load
 
 SHAPE = (32, 32, 430)
@@ -86,7 +86,7 @@ def test_the_volume_carries_its_voxel_size_from_the_field_of_view(recorded):
     fov = load()["oct"]["fov_mm"]
     with h5py.File(recorded[0], "r") as f:
         vox = f["oct/volume"].attrs["voxel_size_mm"]
-        assert int(f.attrs["schema"]) == 1 and int(f.attrs["schema_minor"]) == 1
+        assert int(f.attrs["schema"]) == 1 and int(f.attrs["schema_minor"]) == SCHEMA_MINOR >= 1
     np.testing.assert_allclose(vox, [a / n for a, n in zip(fov, SHAPE, strict=True)])
 
 

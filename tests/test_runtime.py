@@ -252,3 +252,69 @@ def test_the_inference_copy_patches_no_methods_and_leaves_the_model_untouched():
     assert isinstance(layers[0].h_gates, LowpConv)
     for k, v in model.state_dict().items():
         assert torch.equal(v, before[k]), k
+
+
+@pytest.mark.parametrize("name", ["resnet4d", "facresnet4d", "resnet3d-gru"])
+def test_fused_residual_blocks_in_channels_last_fp32_equal_the_plain_forward(name):
+    """The fused 4D residual blocks (pool shortcut added in place, channels-last stem taps) are
+    the model's arithmetic: in fp32 with the channels-last layouts of the bf16 path they give
+    the plain forward of every window."""
+    from inference.fusion import FusedResBlock4d
+
+    model = _model(name)
+    est = StreamingEstimator(model, bf16=False, channels_last=True)
+    assert est.channels_last and any(isinstance(m, FusedResBlock4d) for m in est.net.modules())
+    raw = _raw(8, seed=7)
+    frames = [_dataset_frame(r, "volume") for r in raw]
+    for i, r in enumerate(raw):
+        est.push(r, i, 0)
+        if est.ready():
+            want = _plain_forward(model, frames[i - 5 : i + 1])
+            assert est.estimate() == pytest.approx(want, rel=1e-5, abs=1e-7)
+
+
+def test_the_earlier_inference_copy_is_still_selectable_and_agrees_in_bf16():
+    """blocks=False (the before of the benchmarks) keeps the model-form blocks; both bf16 paths
+    stay within bf16 rounding of the fp32 reference and of each other."""
+    from inference.fusion import FusedResBlock4d
+
+    model = _model("resnet4d")
+    new = StreamingEstimator(model, bf16=True)
+    old = StreamingEstimator(model, bf16=True, blocks=False)
+    assert not any(isinstance(m, FusedResBlock4d) for m in old.net.modules())
+    assert new.describe()["blocks"] and not old.describe()["blocks"]
+    for i, r in enumerate(_raw(7, seed=8)):
+        new.push(r, i, 0)
+        old.push(r, i, 0)
+        if new.ready():
+            a, b, ref = new.estimate(), old.estimate(), new.reference()
+            scale = max(abs(ref), 1e-3)
+            assert abs(a - ref) <= 0.05 * scale and abs(a - b) <= 0.05 * scale, (a, b, ref)
+
+
+def test_pool2_equals_avg_pool3d_in_any_layout():
+    from inference.fusion import pool2
+
+    x = torch.randn(6, 16, 9, 8, 8)
+    want = torch.nn.functional.avg_pool3d(x, 2, 2)
+    for t in (x, x.contiguous(memory_format=torch.channels_last_3d)):
+        got = pool2(t)
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+
+
+def test_the_frozen_per_estimate_network_computes_what_the_eager_one_does():
+    """freeze="auto" traces and freezes ResNet4D's per-estimate network (TorchScript) at the
+    first estimate: the same operations, so the same estimates, fp32 and bf16; other models
+    keep the eager path."""
+    model = _model("resnet4d")
+    for bf16 in (False, True):
+        a = StreamingEstimator(model, bf16=bf16)
+        b = StreamingEstimator(model, bf16=bf16, freeze=False)
+        assert a.freeze and not b.freeze and a.describe()["frozen"]
+        for i, r in enumerate(_raw(8, seed=9)):
+            a.push(r, i, 0)
+            b.push(r, i, 0)
+            if a.ready():
+                assert a.estimate() == pytest.approx(b.estimate(), rel=1e-6, abs=1e-9)
+    assert not StreamingEstimator(_model("cgru-resnet2d"), bf16=False).freeze

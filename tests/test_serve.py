@@ -180,7 +180,9 @@ def test_service_queue_stays_bounded_when_far_behind():
         vol_pub.close()
     gaps = svc.sub.gaps.get("volume", 0)
     assert gaps > 0  # ZeroMQ dropped at the high-water marks instead of queueing
-    assert svc.max_batch <= 4 + 4 + 1  # send HWM + receive HWM (+ the one in hand)
+    # send HWM + receive HWM (+ the one in hand), a few times over: the burst's publisher
+    # refills the freed slots while a drain is under way (seen at 11 on a loaded machine)
+    assert svc.max_batch <= 3 * (4 + 4 + 1)
     assert svc.warmup + svc.seq + svc.skipped + gaps == n + 1
 
 
@@ -273,10 +275,12 @@ def test_volumes_the_estimator_refuses_are_counted_and_the_service_goes_on(rig_b
     bus.connect(svc.pub, est_sub)
     svc.start()
     values = [1, 1000, 2, 2000, 3]
+    deadline = time.monotonic() + 10
     for i, v in enumerate(values):
         vol_pub.publish("volume", bus.volume_header(i, time.monotonic_ns()), volume(v, (4, 4, 4)))
-        time.sleep(0.05)
-    deadline = time.monotonic() + 10
+        # one at a time: a service that lags would drain two and push only the newest
+        while svc.volumes <= i and time.monotonic() < deadline:
+            time.sleep(0.005)
     got = collect(est_sub, lambda: svc.volumes >= len(values) or time.monotonic() > deadline)
     assert [e["force"] for e in got] == [1.0, 2.0, 3.0]  # no NaN was ever published
     assert svc.error is None and svc._thread.is_alive()

@@ -272,4 +272,43 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(mock
     assert sum(gaps.values()) == 0
     with open_experiment(tmp_path / "b" / "exp-000.h5") as e:
         assert e.status == "complete" and e.trajectory["kind"] == "spline"
-        assert e.trajectory["dmax_mm"] == pytest.approx(e.trajectory["plan"]["depth_mm"])
+        # the plan's depth is along the surface normal; the needle travels 1/cos(angle) more
+        scale = e.trajectory["depth_scale"]
+        assert 1.0 <= scale < 1.01
+        assert e.trajectory["dmax_mm"] == pytest.approx(e.trajectory["plan"]["depth_mm"] * scale)
+
+
+FLOOR = {"hexapod": {"workspace_min": [-20.0, -20.0, -16.0, -10.0, -10.0, -10.0]}}
+
+
+def test_a_contact_search_whose_far_end_is_past_the_workspace_stops_at_its_edge_and_finds_contact(
+    tmp_path,
+):
+    """The search's far end (8 mm down) lies below the workspace floor while the surface does
+    not: the search is cut at the floor, never refused whole (it used to abort the session)."""
+    rig = ChildMockRig(tmp_path, mock={})  # the hidden truth: the surface 0.3 mm deeper
+    try:
+        s = run_session(rig, tmp_path / "s", duration_s=1.0, experiments=2,
+                        overrides=merged(FAST, NO_LIMIT, FLOOR))  # fmt: skip
+    finally:
+        rig.close()
+    assert [r.status for r in s.results] == ["complete", "complete"]
+
+
+def test_no_contact_before_the_workspace_floor_refuses_naming_the_limit_and_never_passes_it(
+    tmp_path,
+):
+    rig = ChildMockRig(tmp_path, mock={"surface_z_mm": -17.0})  # below the floor: unreachable
+    try:
+        with pytest.raises(
+            SessionError,
+            match=r"no contact within 4\.\d+ mm, at the hexapod's workspace min Z = -16 mm",
+        ):
+            run_session(
+                rig, tmp_path / "s", duration_s=1.0, overrides=merged(FAST, NO_LIMIT, FLOOR)
+            )
+    finally:
+        rig.close()
+    movs = [c for c in open_truth(rig.truth_path)["hexapod/command"] if c.startswith("MOV")]
+    zs = [float(c.split(" Z ")[1].split()[0]) for c in movs if " Z " in c]
+    assert zs and min(zs) >= -16.0  # the search went to the floor, and no command past it

@@ -179,6 +179,7 @@ READ_BY = {
     "display": ["rig"],
     "serve": ["rig", "inference"],
     "mock": ["mocks", "rig/commands/mock.py"],
+    "calibrate": ["rig"],
 }
 # the declarations and the validator name every key: they are not readers
 NOT_READERS = {"rig/settings.py", "rig/config.py", "rig/rules.py"}

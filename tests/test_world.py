@@ -11,13 +11,16 @@ from mocks.truth import TruthWriter, open_truth
 from mocks.world import G, World, rotation, tool_gravity_wrench
 from recorder.transform import GravityCompensation, TipTransform
 from rig import config
+from tests._session_helpers import BELIEVED, merged
 
 S = 1_000_000_000  # ns
 
 
 @pytest.fixture
 def cfg():
-    return config.load(overrides={"mock": {"netft_drift_n": 0.0}})
+    """The physics on its own: the world's hidden truth set to what the stack believes (flat
+    surface at session.surface_z_mm, the [tool] mass), no drift."""
+    return config.load(overrides=merged(BELIEVED, {"mock": {"netft_drift_n": 0.0}}))
 
 
 def z_path(fn):
@@ -151,7 +154,10 @@ def test_sensor_wrench_out_of_contact_is_tool_gravity_in_any_orientation(cfg):
 
 
 def test_sensor_wrench_in_contact_is_the_tip_force_through_the_lever_arm_for_a_tilted_tool(cfg):
-    c = cfg.replace(tool={"sensor_rotation_deg": [0.0, 0.0, 30.0]})
+    c = cfg.replace(
+        tool={"sensor_rotation_deg": [0.0, 0.0, 30.0]},
+        mock={"sensor_rotation_deg": [0.0, 0.0, 30.0]},
+    )
     z0 = c["mock"]["surface_z_mm"]
     pose = np.array([0.3, -0.2, z0 - 2.5, 4.0, -3.0, 10.0])
     w = World(c, lambda t: pose, t0_ns=0)
@@ -305,3 +311,47 @@ def test_the_true_force_is_smooth_under_streamed_hexapod_targets(cfg):
         step.max(),
         np.percentile(step, 99),
     )
+
+
+def test_the_world_takes_its_tool_and_surface_from_the_mock_truth_not_from_the_stack():
+    """The default [mock] truth differs from [tool]/[session]: the sensor sees the true tool."""
+    c = config.load(overrides={"mock": {"netft_drift_n": 0.0}})
+    m = c["mock"]
+    assert m["tool_mass_kg"] != c["tool"]["mass_kg"]
+    assert m["surface_z_mm"] != c["session"]["surface_z_mm"]
+    pose = np.array([0.0, 0.0, 5.0, 6.0, -4.0, 3.0])
+    w = World(c, lambda t: pose, t0_ns=0)
+    w.advance_to(S)
+    got = w.wrench_provider(S)
+    r_ws = rotation(*pose[3:]) @ rotation(*m["sensor_rotation_deg"])
+    f = r_ws.T @ [0, 0, -m["tool_mass_kg"] * G]
+    assert np.allclose(got[:3], f, atol=1e-12)
+    assert np.allclose(got[3:], np.cross(np.asarray(m["tool_com_mm"]) * 1e-3, f), atol=1e-12)
+    believed = tool_gravity_wrench(c["tool"], pose)
+    assert np.linalg.norm(got[:3] - believed[:3]) > 0.01  # 15 % of 0.12 N and 1.5 deg: > 10 mN
+    # the surface is the true one: tilted, and 0.3 mm below the expected height
+    assert w.tilt_deg == tuple(m["surface_tilt_deg"])
+    assert w.surface_point[2] == pytest.approx(
+        c["tool"]["sensor_offset_mm"][2] - c["tool"]["needle_length_mm"] + m["surface_z_mm"]
+    )
+
+
+def test_a_touch_at_a_fresh_spot_meets_relaxed_material_and_the_same_spot_remembers(cfg):
+    """Out of contact and moved more than FRESH_SPOT_MM sideways: no stress history."""
+    from mocks.world import FRESH_SPOT_MM
+
+    z0 = cfg["mock"]["surface_z_mm"]
+
+    def second_touch(x: float, first_press: bool = True) -> float:
+        def pose_at(t):  # (press 2 mm for 1 s,) lift, move sideways by x, press again at 1.5 s
+            s = t * 1e-9
+            pressed = (first_press and 0.1 <= s < 1.0) or s >= 1.5
+            return np.array([x if s >= 1.2 else 0.0, 0.0, z0 - (2.0 if pressed else -0.5), 0, 0, 0])
+
+        return force(World(cfg, pose_at, t0_ns=0), 1.6)
+
+    never = second_touch(2 * FRESH_SPOT_MM, first_press=False)
+    fresh = second_touch(2 * FRESH_SPOT_MM)
+    same = second_touch(0.0)
+    assert fresh == pytest.approx(never, rel=1e-9)  # as if the first press never happened
+    assert same < 0.99 * fresh  # the old spot has not recovered yet (its slow branches)

@@ -6,7 +6,14 @@ the host sees the device's drift. The surface is the world's state at the true h
 middle of the window, taken just after that time has passed (never a guess of the future) and
 rendered before the window ends; t_device_ns is the device clock at acquisition start; the frame
 is sent when the acquisition ends plus one transport delay (clock.delay_ns()), and the truth
-records the time it really went out (t_send) next to the scheduled t_mid. Frames are acquired whether or not
+records the time it really went out (t_send) next to the scheduled t_mid.
+
+Latency (`latency_ns` >= 0, `[mock] oct_latency_ns`): the volume stamped for the window around
+t_mid shows the tissue as it was at t_mid - latency_ns (the device stamps its frames late), so
+the stack stamps every volume latency_ns too late until `[oct] latency_offset_ns = -latency_ns`
+(added to each volume's time by drivers.oct) corrects it; `rig calibrate latency` measures it.
+The truth's oct/t_mid_ns stays the stamped mid time (what the clock fit must recover); the time
+a volume really shows is t_mid_ns - the file's `oct_latency_ns` attribute. Frames are acquired whether or not
 a client is connected, as on the real device: a client that connects late or reconnects sees the
 gap in frame_index. One client at a time; a new connection replaces the old one.
 
@@ -58,11 +65,15 @@ class OCTMock:
         material: str = "phantom",
         fov_mm: tuple[float, float, float] = (3.0, 3.0, 3.5),
         faults: dict | None = None,
+        latency_ns: int = 0,
     ):
         if rate_hz <= 0:
             raise ValueError(f"rate_hz = {rate_hz}: must be > 0")
         self.host, self.port = host, int(port)
         self.rate_hz = float(rate_hz)
+        if latency_ns < 0:
+            raise ValueError(f"latency_ns = {latency_ns}: must be >= 0 (the tissue seen is past)")
+        self.latency_ns = int(latency_ns)
         self.shape = tuple(shape)
         self.material = material
         self.surface_provider = surface_provider or self._resting_surface
@@ -211,7 +222,7 @@ class OCTMock:
             # not held up by the rendering
             if not self._sleep_until(t_mid + STATE_SETTLED_NS):
                 return
-            surface = self.surface_provider(t_mid)
+            surface = self.surface_provider(t_mid - self.latency_ns)
             # rendered and encoded (the payload CRC of ~1 MB takes a while) before the send is due
             parts = encode_parts(k, dev_start, self.renderer.render(surface))
             self.stats["frames"] += 1

@@ -16,7 +16,7 @@ import shlex
 import sys
 from pathlib import Path
 
-NAMES = ["hexapod", "ftsensor", "oct", "recorder", "stop", "models", "serve"]
+NAMES = ["hexapod", "ftsensor", "oct", "recorder", "stop", "models", "serve", "session"]
 DOC = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
 
 

@@ -23,13 +23,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--volumes", action="store_true", help="also read volume headers for the health panel"
     )
+    parser.add_argument(
+        "--control",
+        metavar="LINK",
+        help="the session's control link (its `control:` line): the page's STOP button stops it",
+    )
     parser.add_argument("--config", help="rig TOML file merged over the default")
+
+
+def control_fragment(link: str) -> str:
+    """The page URL's fragment for a session's control link http://127.0.0.1:PORT/#token=T."""
+    from urllib.parse import parse_qs, urlsplit
+
+    from rig.cli import UsageError
+
+    try:
+        u = urlsplit(link)
+        port = u.port
+    except ValueError:
+        port = None
+    token = parse_qs(u.fragment).get("token", [""])[0] if port else ""
+    if u.scheme != "http" or u.hostname != "127.0.0.1" or not port or not token:
+        raise UsageError(
+            f"--control {link[:80]!r}: must be the session's control link, "
+            "http://127.0.0.1:PORT/#token=TOKEN"
+        )
+    return f"control={port}&token={token}"
 
 
 def run(args: argparse.Namespace) -> int:
     from rig.config import check_value, load
 
     cfg = load(args.config)
+    fragment = None if args.control is None else control_fragment(args.control)
     # flags are checked by the rule of the key they replace, before anything connects or binds
     for flag, key, value in (
         ("--bus", "bus.endpoint", args.bus),
@@ -83,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
     except (BusError, RuntimeError) as e:
         print(f"rig display: {e}", file=sys.stderr)
         return 2
+    if fragment is not None:
+        url = f"{url}#{fragment}"
     print(f"rig display: {url} (bus {bus}, estimates {estimates}); Ctrl-C to stop", flush=True)
     try:
         while True:

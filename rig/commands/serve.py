@@ -26,9 +26,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:0, ...")
     parser.add_argument("--config", help="rig TOML file merged over the default")
     parser.add_argument("--status-interval", type=float, help="seconds between status lines")
+    parser.add_argument(
+        "--earlier-path",
+        action="store_true",
+        help="the estimator as before issue #13 (model-form residual blocks, the stem output in "
+        "the default layout, no frozen graph): for before/after benchmarks (rig bench session)",
+    )
 
 
-def load_estimator(checkpoint: str, device: str):
+def torch_threads() -> int:
+    """Pinned to some of the cores (rig.children.core_layout, a session's estimator): all of
+    them, it has them to itself. Otherwise one core stays free: with torch on every core
+    ZeroMQ's I/O thread starves and the service reads volumes that are hundreds of ms old
+    (measured in `rig bench serve`)."""
+    online = os.cpu_count() or 1
+    mine = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else online
+    return mine if mine < online else max(1, online - 1)
+
+
+def load_estimator(checkpoint: str, device: str, earlier: bool = False):
     """The streaming estimator from `inference.runtime`, imported only here (it pulls in torch)."""
     try:
         from inference.runtime import StreamingEstimator
@@ -36,10 +52,9 @@ def load_estimator(checkpoint: str, device: str):
         raise EstimatorUnavailable(
             f"the streaming estimator is not available (inference.runtime.StreamingEstimator: {e})"
         ) from None
-    # One core stays free on CPU: with torch on every core ZeroMQ's I/O thread starves and the
-    # service reads volumes that are hundreds of ms old (measured in `rig bench serve`).
-    threads = max(1, (os.cpu_count() or 2) - 1) if device == "cpu" else None
-    return StreamingEstimator.from_checkpoint(checkpoint, device, threads=threads)
+    threads = torch_threads() if device == "cpu" else None
+    kw = {"blocks": False, "freeze": False} if earlier else {}
+    return StreamingEstimator.from_checkpoint(checkpoint, device, threads=threads, **kw)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         # a missing file, or one that is not one of our checkpoints, raises
         # inference.checkpoint.CheckpointError (nothing in it runs): rig.cli prints it as one
         # line, exit status 3
-        estimator = load_estimator(args.checkpoint, args.device)
+        estimator = load_estimator(args.checkpoint, args.device, args.earlier_path)
     except EstimatorUnavailable as e:
         print(f"rig serve: {e}", file=sys.stderr)
         return 2

@@ -102,6 +102,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "recording octforce-events, then go on",
     )
     parser.add_argument(
+        "--calibrate",
+        metavar="WHAT",
+        help="before the first experiment: calibrate, in this order, any of tool,surface,latency "
+        "(comma-separated; docs/calibration.md); the results apply to this session and are "
+        "stored in each experiment file",
+    )
+    parser.add_argument(
         "--no-sensor",
         action="store_true",
         help="no force sensor (session.force_sensor = false): needs --estimate and "
@@ -137,6 +144,17 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--lsl-wait needs --lsl")
     if args.lsl_wait is not None and not 0 <= args.lsl_wait <= 3600:
         raise UsageError(f"--lsl-wait {args.lsl_wait:g}: must be between 0 and 3600 s")
+    calibrate = tuple(w.strip() for w in (args.calibrate or "").split(",") if w.strip())
+    if calibrate:
+        from rig.calibrate.steps import KINDS
+
+        bad = [w for w in calibrate if w not in KINDS]
+        if bad:
+            raise UsageError(
+                f"--calibrate {args.calibrate}: {bad} unknown; choose from {list(KINDS)}"
+            )
+        if args.no_sensor:
+            raise UsageError("--calibrate needs the force sensor (not with --no-sensor)")
     if args.lsl:
         from rig.lsl import import_pylsl
 
@@ -161,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         demo_stop=args.demo_stop,
         lsl=args.lsl,
         lsl_wait_s=args.lsl_wait,
+        calibrate=calibrate,
     )
     # refused here, before anything connects, binds or is written: one line on stderr
     if args.estimate is not None and not args.estimate.is_file():
@@ -177,9 +196,27 @@ def run(args: argparse.Namespace) -> int:
 # --- the whole command ----------------------------------------------------------------------------
 
 
-def _start_display(console: Console, cfg, publisher: bus.Publisher):
+def _start_control(console: Console):
+    """The control endpoint the display page sends STOP to (rig.control), or None: started for
+    every session, so that a `rig display` started later can stop it too."""
+    from rig.control import ControlEndpoint
+
+    try:
+        control = ControlEndpoint().start()
+    except OSError as e:  # logged: the terminal and the other stops remain
+        console.print(f"control: not started ({e})", markup=False)
+        return None
+    console.print(
+        f"control: {control.url} (STOP from a display: rig display --control '{control.link}')",
+        markup=False,
+    )
+    return control
+
+
+def _start_display(console: Console, cfg, publisher: bus.Publisher, control=None):
     """The live display on the session's bus, or None: a viewer never keeps a session from
-    running (its failure is one line)."""
+    running (its failure is one line). With `control` its page's link carries the endpoint and
+    token of the STOP button."""
     from rig.display import DisplayServer  # the web server: only with --display
 
     d, sf = cfg["display"], cfg["safety"]
@@ -196,10 +233,14 @@ def _start_display(console: Console, cfg, publisher: bus.Publisher):
         oct_rate_hz=cfg["oct"]["rate_hz"],
     )
     try:
-        console.print(f"display: {display.start()}")
+        url = display.start()
     except Exception as e:  # logged: the session runs without its viewer
         console.print(f"display: not started ({e})", markup=False)
         return None
+    if control is not None:
+        control.allow_display_port(getattr(display, "bound_port", None) or d["port"])
+        url = f"{url}#{control.fragment}"
+    console.print(f"display: {url}", markup=False)
     return display
 
 
@@ -324,6 +365,7 @@ def run_session(opts: SessionOptions) -> int:
     estimator: EstimatorChild | None = None
     publisher: bus.Publisher | None = None
     display = None
+    control = None
     results: list[ExperimentResult] = []
     failures: list[str] = []
     failure: str | None = None
@@ -356,8 +398,11 @@ def run_session(opts: SessionOptions) -> int:
             ep = estimator.start(cfg["session"]["estimate_wait_s"])
             cfg = cfg.replace(bus={"estimate_endpoint": ep})
             console.print(f"estimator: publishing estimate on {ep}", markup=False)
+        control = _start_control(console)
+        if control is not None:  # a `rig display` of this config serves its page here
+            control.allow_display_port(cfg["display"]["port"])
         if opts.display and publisher is not None:
-            display = _start_display(console, cfg, publisher)
+            display = _start_display(console, cfg, publisher, control)
         if opts.clear_stops_as is not None:
             decide = named_operator(opts.clear_stops_as)
         elif opts.mock and not sys.stdin.isatty():
@@ -367,14 +412,17 @@ def run_session(opts: SessionOptions) -> int:
                 "(on a real rig the latch waits for you)"
             )
         else:
-            decide = terminal_operator(opts.quiet)
+            decide = terminal_operator(opts.quiet, page=control)
         session = Session(
             cfg, plans, out_dir, session_id, console=console, quiet=opts.quiet,
             publisher=publisher, decide=decide, listen_bus=True,
             require_estimates=bool(cfg["safety"]["estimate_stop"] or opts.estimate is not None),
             estimator_info={"checkpoint": str(opts.estimate)} if opts.estimate else None,
             on_connected=None if lsl is None else lambda s: lsl.start(s, publisher),
+            calibrate=opts.calibrate,
         )  # fmt: skip
+        if control is not None:
+            control.get_latch = lambda: session.latch  # the display's STOP: the session's latch
         limit = cfg["safety"]["force_limit_n"]
 
         def progress(plan: ExperimentPlan) -> Progress | None:
@@ -402,6 +450,13 @@ def run_session(opts: SessionOptions) -> int:
                 display.close()
             except Exception as e:  # counted and reported below
                 failures.append(f"display close: {type(e).__name__}: {e}")
+        if control is not None:
+            control.close()
+            refused = {k: v for k, v in control.refused.items() if v}
+            if refused:
+                failures.append(
+                    f"control: requests refused {refused} (last: {control.last_refusal})"
+                )
         if lsl is not None:
             lsl.close()
         if estimator is not None:

@@ -2,6 +2,11 @@
 
 Multi-GPU: `torchrun --nproc_per_node N -m rig.cli train ... --device cuda` (one process per GPU,
 DistributedDataParallel; `--batch` is per process).
+
+TensorBoard scalars (loss, learning rate, validation MAE/rMAE/PCC, throughput; docs/training.md)
+go to `--logdir` (default `<out stem>.tb/` beside --out; `tensorboard --logdir DIR` shows them);
+`--no-tensorboard` writes none. Without the 'tensorboard' extra an explicit --logdir is refused
+(exit 2) and the default one is skipped with a warning. The progress bar stays either way.
 """
 
 from __future__ import annotations
@@ -38,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from <out>.last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--out", required=True, help="checkpoint path (best by validation MAE)")
+    parser.add_argument(
+        "--logdir",
+        default=None,
+        help="TensorBoard event files (default: <out stem>.tb beside --out)",
+    )
+    parser.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard logs")
 
 
 def held_out_fold(data: list[str], folds: int | None, fold: int | None) -> tuple[list, list]:
@@ -56,9 +67,25 @@ def held_out_fold(data: list[str], folds: int | None, fold: int | None) -> tuple
         raise UsageError(f"--folds {folds} --fold {fold}: {e}") from None
 
 
+def logdir_of(args: argparse.Namespace) -> tuple[str | None, bool]:
+    """(logdir, optional): where the TensorBoard files go, and whether a missing tensorboard
+    package only warns (the default folder) rather than refuses (an explicit --logdir)."""
+    from inference.train import default_logdir
+    from rig.cli import UsageError
+
+    if args.no_tensorboard:
+        if args.logdir is not None:
+            raise UsageError(f"--logdir {args.logdir} and --no-tensorboard: choose one")
+        return None, False
+    if args.logdir is not None:
+        return args.logdir, False
+    return str(default_logdir(args.out)), True
+
+
 def run(args: argparse.Namespace) -> int:
     from inference.train import TrainConfig, train
 
+    logdir, optional = logdir_of(args)
     data, test = held_out_fold(args.data, args.folds, args.fold)
     if test:
         print(f"fold {args.fold} of {args.folds}: {len(test)} experiments held out for testing:")
@@ -69,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps, batch=args.batch, lr=args.lr, seed=args.seed,
         device=args.device, val=args.val, resume=args.resume, pseudo=args.pseudo,
         val_every=args.val_every, cache_dir=args.cache_dir, workers=args.workers,
-        progress=not args.no_progress,
+        progress=not args.no_progress, logdir=logdir, logdir_optional=optional,
     )  # fmt: skip
     # --resume with a state that is not ours raises inference.checkpoint.CheckpointError (nothing
     # in it runs); rig.cli prints it as one line, exit status 3
@@ -78,4 +105,6 @@ def run(args: argparse.Namespace) -> int:
         mae = result.get("val_mae")
         shown = f", validation MAE {mae * 1e3:.2f} mN" if mae is not None else ""
         print(f"trained {args.model}: {result['steps']} steps{shown}; checkpoint {args.out}")
+        if result.get("logdir"):
+            print(f"TensorBoard: tensorboard --logdir {result['logdir']}")
     return 0

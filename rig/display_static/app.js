@@ -9,7 +9,7 @@ const LIMIT_NAMES = { force_limit_n: "force limit", estimate_limit_n: "estimate 
 const MAX_POINTS = 50000;
 
 const state = { m: [], e: [], p: [], next: { m: 0, e: 0, p: 0 }, now: 0, recvAt: 0, windowS: 10, status: null,
-                samples: 0, updates: 0, frames: 0 };
+                samples: 0, updates: 0, frames: 0, images: 0 };
 const $ = (id) => document.getElementById(id);
 
 function append(key, points, first) {
@@ -38,6 +38,7 @@ function fmt(v, digits = 3) {
 }
 
 function onMessage(msg) {
+  if (msg.type === "image") { drawImages(msg); return; }
   if (msg.type === "snapshot") {
     state.m = []; state.e = []; state.p = [];
     state.next = { m: msg.m0, e: msg.e0, p: msg.p0 };
@@ -59,6 +60,7 @@ function onMessage(msg) {
 function showStatus(s) {
   const latch = s.latch || {};
   const banner = $("banner");
+  $("clear").hidden = !(latch.stopped && control);
   if (latch.stopped) {
     banner.hidden = false;
     $("banner-cause").textContent = latch.cause;
@@ -91,6 +93,8 @@ function showStatus(s) {
   $("sample-count").textContent = String(state.samples);
   $("update-count").textContent = String(state.updates);
   $("client-drops").textContent = String(h.client_drops);
+  // the newest image's age now (it grows when the images stop coming)
+  if (h.image && h.image.age_s !== null) $("image-age").textContent = `${Math.round(h.image.age_s * 1000)} ms`;
   const ev = $("events");
   ev.replaceChildren(...(s.events || []).slice().reverse().map((e) => {
     const li = document.createElement("li");
@@ -195,5 +199,109 @@ function connect() {
   };
 }
 
+// --- the OCT images (rig/images.py): B-scan rows are x, columns depth; depth map rows x, cols y
+function bytesOf(b64) {
+  const text = atob(b64);
+  const out = new Uint8Array(text.length);
+  for (let i = 0; i < text.length; i++) out[i] = text.charCodeAt(i);
+  return out;
+}
+
+function drawImages(msg) {
+  const b = msg.bscan, bs = bytesOf(b.b64);
+  const bc = $("bscan");
+  if (bc.width !== b.rows || bc.height !== b.cols) { bc.width = b.rows; bc.height = b.cols; }
+  const bctx = bc.getContext("2d");
+  const img = bctx.createImageData(b.rows, b.cols);
+  for (let x = 0; x < b.rows; x++) {
+    for (let z = 0; z < b.cols; z++) {
+      const v = bs[x * b.cols + z], i = (z * b.rows + x) * 4;
+      img.data[i] = img.data[i + 1] = img.data[i + 2] = v; img.data[i + 3] = 255;
+    }
+  }
+  bctx.putImageData(img, 0, 0);
+  const d = msg.depth, ds = bytesOf(d.b64);
+  const dc = $("depthmap"), dctx = dc.getContext("2d");
+  const cw = dc.width / d.rows, ch = dc.height / d.cols;
+  for (let x = 0; x < d.rows; x++) {
+    for (let y = 0; y < d.cols; y++) {
+      const v = 255 - ds[x * d.cols + y];  // deeper is darker
+      dctx.fillStyle = `rgb(${v},${Math.round(v * 0.85)},${Math.round(v * 0.6)})`;
+      dctx.fillRect(x * cw, y * ch, Math.ceil(cw), Math.ceil(ch));
+    }
+  }
+  dctx.strokeStyle = "#4fc3f7"; dctx.lineWidth = 2;  // the row the B-scan shows
+  dctx.beginPath(); dctx.moveTo(0, (msg.needle_y + 0.5) * ch); dctx.lineTo(dc.width, (msg.needle_y + 0.5) * ch);
+  dctx.stroke();
+  state.images++;
+  $("needle-y").textContent = String(msg.needle_y);
+  $("image-frame").textContent = String(msg.frame_index);
+  $("image-age").textContent = `${Math.round(msg.age_s * 1000)} ms`;
+  $("image-dip").textContent = fmt(msg.dip_samples, 1);
+  $("image-count").textContent = String(state.images);
+}
+
+// --- STOP and clear: the session's control endpoint (rig/control.py), named in the URL's #fragment
+const control = (() => {
+  const p = new URLSearchParams(location.hash.slice(1));
+  const port = p.get("control"), token = p.get("token");
+  if (!port || !/^[0-9]{1,5}$/.test(port) || !token) return null;
+  return { base: `${location.protocol}//127.0.0.1:${port}`, token };
+})();
+
+async function post(path, body) {
+  const r = await fetch(control.base + path, {
+    method: "POST", mode: "cors", cache: "no-store",
+    headers: { "Content-Type": "application/json", "X-Rig-Token": control.token },
+    body: JSON.stringify(body || {}),
+  });
+  let data = {};
+  try { data = await r.json(); } catch (e) { /* no JSON body */ }
+  return { ok: r.ok, status: r.status, data };
+}
+
+function say(text, outcome) {
+  $("control-state").textContent = text;
+  document.body.dataset.stop = outcome;
+}
+
+async function sendStop() {
+  say("STOP: sending", "sending");
+  try {
+    const r = await post("/stop");
+    if (r.ok) say(r.data.latched ? "STOP sent: the latch is set (operator)" :
+                  `STOP sent: the latch was already set (${r.data.cause})`, "sent");
+    else say(`STOP refused (${r.status}): ${r.data.error || "no reason given"}`, "failed");
+  } catch (e) {
+    say(`STOP not delivered: ${e}. Use the hexapod's own stop.`, "failed");
+  }
+}
+
+async function askClear() {
+  try {
+    const s = await post("/status");
+    if (!s.ok) return say(`clear refused (${s.status}): ${s.data.error || ""}`, "failed");
+    if (!s.data.stopped) return say("the latch is not set", "sent");
+    if (!s.data.clear_allowed) {
+      return say("the session is not asking to clear this stop: answer at its terminal", "failed");
+    }
+    const what = s.data.detail ? `${s.data.cause}: ${s.data.detail}` : s.data.cause;
+    if (!window.confirm(`Clear the stop "${what}"?\n\nThe latch is released and the tip backs out.`)) {
+      return say("clear cancelled: the latch stays set", "sent");
+    }
+    const r = await post("/clear", { t_ns: s.data.t_ns, cause: s.data.cause });
+    if (r.ok) say(`clear sent: ${r.data.cause} (the session clears and retracts)`, "cleared");
+    else say(`clear refused (${r.status}): ${r.data.error || ""}`, "failed");
+  } catch (e) {
+    say(`clear not delivered: ${e}`, "failed");
+  }
+}
+
+if (control) {
+  $("stop").disabled = false;
+  say("STOP ready", "ready");
+}
+$("stop").addEventListener("click", sendStop);
+$("clear").addEventListener("click", askClear);
 window.addEventListener("resize", draw);
 connect();
