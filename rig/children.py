@@ -30,11 +30,10 @@ from typing import IO, Any
 
 from rig.devices import SessionError
 
-LAYOUT_ENV = "OCTFORCE_CORE_LAYOUT"  # auto (default), split, estimator or off: see core_layout
-LAYOUTS = ("auto", "split", "estimator", "off")
+LAYOUTS = ("auto", "split", "estimator", "off")  # [serve] core_layout
 
 
-def core_layout(cpus=None, mode: str | None = None) -> dict[str, set[int] | None] | None:
+def core_layout(cpus=None, mode: str = "auto") -> dict[str, set[int] | None] | None:
     """The cores of a session's estimator, and those the session and its other children keep.
 
     `split`: the estimator the upper half of the usable cores (the last one of 2 or 3), the
@@ -44,16 +43,14 @@ def core_layout(cpus=None, mode: str | None = None) -> dict[str, set[int] | None
     below: on 2 cores a split leaves the session and the mock rig one core, and a pinned
     estimator cannot leave a core that other work has taken (measured on this shared 2-core
     machine: a pinned estimator got 10 % of its core and estimated 4 % of the volumes).
-    `off` or fewer than 2 usable cores: None, nothing pinned. The mode comes from
-    $OCTFORCE_CORE_LAYOUT unless given.
+    `off` or fewer than 2 usable cores: None, nothing pinned. The mode is `[serve] core_layout`.
 
     Why: unpinned, the estimator's computations of several ms are preempted by every wake-up
     of the receive threads and of the mock's senders (the scheduler favours threads that
     sleep), so an estimate takes several times its compute in a session; on cores of its own
     it runs undisturbed and never delays a receive thread (docs/runtime.md, core layout)."""
-    mode = (mode or os.environ.get(LAYOUT_ENV) or "auto").lower()
     if mode not in LAYOUTS:
-        raise ValueError(f"{LAYOUT_ENV} = {mode!r}: must be one of {', '.join(LAYOUTS)}")
+        raise ValueError(f"serve.core_layout = {mode!r}: must be one of {', '.join(LAYOUTS)}")
     if mode == "off":
         return None
     if cpus is None:
@@ -254,6 +251,7 @@ class EstimatorChild(Child):
         config_path: Path | None = None,
         device: str = "cpu",
         extra: Sequence[str] = (),
+        core_layout_mode: str = "auto",
     ):
         cmd = [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(checkpoint),
                "--bus-in", bus_in, "--bus-out", bus_out, "--device", device, *extra]  # fmt: skip
@@ -262,7 +260,7 @@ class EstimatorChild(Child):
         super().__init__("the estimator", cmd, stop_signal=signal.SIGINT, die_with_parent=True)
         self.endpoint: str | None = None
         try:
-            self.layout = core_layout() if device == "cpu" else None
+            self.layout = core_layout(mode=core_layout_mode) if device == "cpu" else None
         except ValueError as e:
             raise SessionError(f"the estimator: {e}") from None
         self.cpus = None if self.layout is None else self.layout["estimator"]

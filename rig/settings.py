@@ -418,6 +418,13 @@ class Serve(SectionBase):
         "s",
         non_negative(3600),
     )
+    core_layout: str = setting(
+        "auto",
+        "cores of a session's estimator (`rig session --estimate`, CPU): split = the upper half "
+        "for it, the rest for the session and the mock; estimator = only it pinned; auto = "
+        "split from 4 cores on, nothing pinned below; off = nothing pinned (docs/runtime.md)",
+        rule=one_of("auto", "split", "estimator", "off"),
+    )
 
 
 @dataclass(frozen=True, eq=False)

@@ -86,7 +86,7 @@ def test_the_core_layout_gives_the_estimator_its_own_cores():
     assert core_layout([0, 1], "split") == {"estimator": {1}, "session": {0}}
     eight = core_layout(range(8), "auto")
     assert eight == {"estimator": {4, 5, 6, 7}, "session": {0, 1, 2, 3}}
-    with pytest.raises(ValueError, match="OCTFORCE_CORE_LAYOUT = 'fast'"):
+    with pytest.raises(ValueError, match="serve.core_layout = 'fast'"):
         core_layout([0, 1], "fast")
 
 

@@ -43,7 +43,7 @@ from rig.bench.session_measure import (
     stale_limits_ms,
 )
 from rig.bench.threadnames import sitecustomize_dir
-from rig.children import LAYOUT_ENV, core_layout
+from rig.children import core_layout
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -149,10 +149,15 @@ def _env(names_dir: Path) -> dict:
 
 
 def run_one(
-    ctx: dict, sid: str, duration: float, estimate: Path | None, env: dict | None = None
+    ctx: dict, sid: str, duration: float, estimate: Path | None, core_layout_mode: str | None = None
 ) -> dict:
-    """One `rig session --mock` in its own process: its measurements (see the module doc)."""
+    """One `rig session --mock` in its own process: its measurements (see the module doc);
+    `core_layout_mode`: its `[serve] core_layout`, else the benchmark's config's."""
     out, cfg_path = ctx["out"], ctx["config_path"]
+    if core_layout_mode is not None:
+        cfg_path = with_core_layout(
+            cfg_path, core_layout_mode, out / f"bench-{core_layout_mode}.toml"
+        )
     truth = out / f"truth-{sid}.h5"
     cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg_path),
            "--experiments", "1", "--duration", f"{duration:g}", "--out", str(out / "runs"),
@@ -163,9 +168,7 @@ def run_one(
     log = out / f"{sid}.log"
     exp = out / "runs" / sid / "exp-000.h5"
     with open(log, "wb") as f:
-        proc = subprocess.Popen(
-            cmd, stdout=f, stderr=subprocess.STDOUT, env={**ctx["env"], **(env or {})}
-        )
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=ctx["env"])
         sampler = CpuSampler(proc.pid, {proc.pid: "rig session"}).start()
         t_start = None
         try:
@@ -288,7 +291,20 @@ def context(out: Path, config: Path | None = None, seed: int = 5) -> dict:
         "out": out, "config_path": cfg_path, "seed": seed,
         "estimate_endpoint": f"tcp://127.0.0.1:{port}", "env": _env(names), "names_dir": names,
         "limits": stale_limits_ms(cfg), "oct_rate_hz": cfg["oct"]["rate_hz"],
+        "core_layout": cfg["serve"]["core_layout"],
     }  # fmt: skip
+
+
+def with_core_layout(cfg_path: Path, mode: str, out: Path) -> Path:
+    """A copy of the benchmark's config with `[serve] core_layout = mode`."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(Path(cfg_path).read_text())
+    data.setdefault("serve", {})["core_layout"] = mode
+    out.write_text(tomli_w.dumps(data))
+    return out
 
 
 def run(args: argparse.Namespace) -> str:
@@ -312,10 +328,10 @@ def _run(args: argparse.Namespace, out: Path, ctx: dict) -> str:
     results.append(run_one(ctx, "with", args.duration, ckpt))
     if not args.no_compare:
         for mode in ("estimator", "split", "off"):
-            if core_layout(mode=mode) == core_layout():
-                continue  # what `with` (the default, auto) ran already
+            if core_layout(mode=mode) == core_layout(mode=ctx["core_layout"]):
+                continue  # what `with` (the configured layout) ran already
             sid = f"with-{'unpinned' if mode == 'off' else mode}"
-            results.append(run_one(ctx, sid, args.duration, ckpt, env={LAYOUT_ENV: mode}))
+            results.append(run_one(ctx, sid, args.duration, ckpt, core_layout_mode=mode))
     alone = serve_alone(ctx, ckpt, args.serve_duration)
     earlier = None
     if not args.no_compare:
@@ -371,7 +387,8 @@ def report(args, ctx, ckpt, results, alone, earlier, soak, peak, load0) -> str:
         f"Sessions: `rig session --mock --experiments 1 --duration {args.duration:g} --quiet` "
         f"(seed {args.seed}), with `--estimate {ckpt.name}` where the estimator runs; the "
         "mock rig and `rig serve` are its children. `with` uses the default core layout "
-        f"(rig.children.core_layout, `{LAYOUT_ENV}=auto`: nothing pinned below 4 cores), "
+        f"(rig.children.core_layout, `[serve] core_layout = {ctx['core_layout']!r}`; "
+        "auto: nothing pinned below 4 cores), "
         "`with-estimator` the estimator alone on the last core, `with-split` the estimator "
         "there and everything else on the others, `with-unpinned` none (the layouts that "
         "differ from the default are run). Latency: volume publish -> estimate publish "

@@ -393,6 +393,7 @@ def run_session(opts: SessionOptions) -> int:
             estimator = EstimatorChild(
                 Path(opts.estimate), publisher.endpoint, cfg["bus"]["estimate_endpoint"],
                 opts.config_path, opts.estimate_device,
+                core_layout_mode=cfg["serve"]["core_layout"],
             )  # fmt: skip
             console.print(f"estimator: starting rig serve --checkpoint {opts.estimate}")
             ep = estimator.start(cfg["session"]["estimate_wait_s"])
