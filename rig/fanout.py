@@ -28,7 +28,7 @@ import numpy as np
 from drivers.ftsensor import WrenchSample
 from drivers.oct import Volume
 from rig import bus
-from rig.devices import RigDevices
+from rig.devices import DeviceLost, RigDevices
 from rig.images import IMAGE_HZ, encode_image
 from rig.safety import Trip
 
@@ -185,6 +185,23 @@ class StreamFanout:
             self.failures.append(f"bus event {kind!r}: {type(e).__name__}: {e}")
 
     # ------------------------------------------------------------------ windows
+    def wait_streams(self, timeout_s: float, wrench: bool = True) -> None:
+        """Both streams flowing (more than 10 wrench records, unless `wrench` is False, and 2
+        volumes) within timeout_s, else DeviceLost naming what is missing."""
+        wr, vol = self.wrench_rate, self.volume_rate
+        need_wr = 10 if wrench else -1
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if wr.count > need_wr and vol.count > 2:
+                return
+            time.sleep(0.02)
+        missing = []
+        if wr.count <= need_wr:
+            missing.append(f"force sensor ({wr.count} wrench records)")
+        if vol.count <= 2:
+            missing.append(f"OCT ({vol.count} volumes)")
+        raise DeviceLost(f"no data within {timeout_s} s from: {', '.join(missing)}")
+
     def collect_raw(self, n: int, timeout_s: float) -> np.ndarray | None:
         """The next n raw SI wrenches (sensor frame, unprocessed), or None after timeout_s."""
         self._raw_done.clear()

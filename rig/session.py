@@ -246,25 +246,10 @@ class Session:
             "limits",
             json.dumps({k: s[k] for k in ("force_limit_n", "estimate_limit_n", "predict_limit_n")}),
         )
-        self._wait_streams(5.0)
+        self.fanout.wait_streams(5.0, wrench=self.has_sensor)
         if self.require_estimates:
             self._wait_estimates(float(cfg["session"]["estimate_wait_s"]))
         self.safety.arm()
-
-    def _wait_streams(self, timeout_s: float) -> None:
-        wr, vol = self.fanout.wrench_rate, self.fanout.volume_rate
-        deadline = time.monotonic() + timeout_s
-        need_wr = 10 if self.has_sensor else -1
-        while time.monotonic() < deadline:
-            if wr.count > need_wr and vol.count > 2:
-                return
-            time.sleep(0.02)
-        missing = []
-        if wr.count <= need_wr:
-            missing.append(f"force sensor ({wr.count} wrench records)")
-        if vol.count <= 2:
-            missing.append(f"OCT ({vol.count} volumes)")
-        raise DeviceLost(f"no data within {timeout_s} s from: {', '.join(missing)}")
 
     def _wait_estimates(self, timeout_s: float) -> None:
         """Nothing moves under estimate-based protection before the estimator is streaming."""

@@ -23,7 +23,7 @@ from drivers.oct import Volume
 from rig import safety
 from rig.config import Config
 from rig.console import named_operator, never_clear
-from rig.devices import DeviceLost, RigDevices, SessionError
+from rig.devices import RigDevices, SessionError
 from rig.fanout import StreamFanout
 from rig.plan import ExperimentPlan, plan_experiments
 from rig.procedure import ExperimentResult, Procedure, Tripped
@@ -164,7 +164,7 @@ class RigRuntime:
                     software_version=getattr(rig, "__version__", "0"), say=self.log,
                 )  # fmt: skip
                 devices.start()
-                self._wait_streams(stream_timeout_s)
+                self.fanout.wait_streams(stream_timeout_s)
                 self.safety.arm()
                 self._reference(proc)
                 self.procedure = proc
@@ -173,17 +173,6 @@ class RigRuntime:
                 self.procedure = None
                 self._close_parts()
                 raise
-
-    def _wait_streams(self, timeout_s: float) -> None:
-        wr, vol = self.fanout.wrench_rate, self.fanout.volume_rate
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if wr.count > 10 and vol.count > 2:
-                return
-            time.sleep(0.02)
-        raise DeviceLost(
-            f"no data within {timeout_s} s: {wr.count} wrench records, {vol.count} volumes"
-        )
 
     def _reference(self, proc: Procedure) -> None:
         """Servo on; FRF only when some axis is not referenced (the session references always,

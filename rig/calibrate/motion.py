@@ -113,15 +113,7 @@ class CalibrationRig:
 
     # ------------------------------------------------------------------ streams
     def wait_streams(self, timeout_s: float) -> None:
-        wr, vol = self.fanout.wrench_rate, self.fanout.volume_rate
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if wr.count > 10 and vol.count > 2:
-                return
-            time.sleep(0.02)
-        raise DeviceLost(
-            f"no data within {timeout_s} s: {wr.count} wrench records, {vol.count} volumes"
-        )
+        self.fanout.wait_streams(timeout_s)
 
     def average(self, seconds: float) -> Averaged:
         """The raw wrenches of the next `seconds` (at least 10 records), averaged."""
