@@ -78,7 +78,8 @@ def test_every_received_command_goes_to_the_truth_recorder_with_its_receive_time
     try:
         h = _connect(m)
         h.is_moving()
-        h.stop_now()
+        h.stop_now()  # returns once #24 is handed to the OS: the mock reads it a moment later
+        assert wait_until(lambda: any(c == "#24" for _, c in truth.rows), 5.0)
         h.close()
     finally:
         m.close()
