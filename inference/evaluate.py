@@ -52,10 +52,16 @@ def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu"
     model, ckpt = loaded if loaded is not None else load_model(checkpoint, device)
     ds = ForceDataset(find_experiments(data), ckpt["representation"], ckpt["p"], ckpt["f"],
                       Preprocessing(**ckpt["preprocessing"]), cache_dir)  # fmt: skip
-    y, yhat = predict(model, ds, device)
+    if getattr(model, "stateful", False):  # as the estimator runs it (inference.sequences)
+        from inference.sequences import predict_stream
+
+        y, yhat, keys = predict_stream(model, ds, device)
+    else:
+        y, yhat = predict(model, ds, device)
+        keys = [ds.key(i) for i in range(len(ds))]
     return {"checkpoint": str(checkpoint), "model": ckpt["model"], "p": ckpt["p"],
             "f": ckpt["f"], "representation": ckpt["representation"],
-            "keys": [ds.key(i) for i in range(len(ds))], "y": y, "yhat": yhat}  # fmt: skip
+            "keys": keys, "y": y, "yhat": yhat}  # fmt: skip
 
 
 def evaluate(checkpoint, data, compare=None, plots=None, device="cpu", cache_dir=None) -> dict:

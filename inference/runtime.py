@@ -109,7 +109,8 @@ class _Ring:
 # ---------------------------------------------------------------- the estimator
 
 
-MODES = ("stem-taps", "frames", "single", "window")
+MODES = ("stem-taps", "frames", "single", "window", "state")
+MAX_GAP = 3  # a stateful model's state is reset after more missing frames than this (50 ms)
 
 
 class StreamingEstimator:
@@ -121,6 +122,13 @@ class StreamingEstimator:
     so a window never mixes experiments; `reset()` does the same explicitly. Missing frame
     indices (volumes dropped upstream) are counted in `gaps`; the window then holds the newest
     `history` volumes received.
+
+    A stateful model (`model.stateful`, mode "state": cgru-resnet3d-stream) carries its hidden
+    state instead of a window: every pushed frame is one recurrent step (run at the next
+    estimate, the frames pushed since then in order), and an estimate is the trunk on the
+    newest state. `history` is its warm-up: `ready()` once that many frames were stepped since
+    the last reset. Besides the resets above, more than `max_gap` missing frames reset it
+    (counted in `state_resets`): a state that skipped them would describe a world gone by.
     """
 
     def __init__(
@@ -141,6 +149,7 @@ class StreamingEstimator:
         threads: int | None = None,
         blocks: bool = True,
         freeze: bool | str = "auto",
+        max_gap: int = MAX_GAP,
     ) -> None:
         if threads is not None:  # process-wide: torch has one intra-op pool
             if threads < 1:
@@ -197,6 +206,11 @@ class StreamingEstimator:
         self.encoded_total = 0
         self._encoded = 0  # frames (counted as _frames.count) whose per-frame layers ran
         self.compute_ns = 0
+        self.max_gap = int(max_gap)
+        self._state: torch.Tensor | None = None  # mode "state": the carried hidden state
+        self._unstepped: list[torch.Tensor] = []  # mode "state": frames pushed, not stepped yet
+        self._stepped = 0  # mode "state": frames stepped since the last reset
+        self.state_resets = 0
 
     # -- construction
 
@@ -234,6 +248,8 @@ class StreamingEstimator:
             return "single"
         if not reuse:
             return "window"
+        if getattr(self.net, "stateful", False):
+            return "state"
         if getattr(self.net, "tap_stem", False):
             return "stem-taps"
         if getattr(self.net, "frame_stem", False):
@@ -262,8 +278,12 @@ class StreamingEstimator:
         self._codes.reset()
         self._encoded = 0
         self.last_frame_index = None
+        self._state, self._stepped = None, 0
+        self._unstepped.clear()
 
     def ready(self) -> bool:
+        if self.mode == "state":
+            return self._stepped + len(self._unstepped) >= self.history
         return self._frames.full()
 
     def preprocess(self, data: np.ndarray) -> torch.Tensor:
@@ -284,9 +304,16 @@ class StreamingEstimator:
                 self.restarts += 1
                 self.reset()
             elif frame_index > self.last_frame_index + 1:
-                self.gaps += frame_index - self.last_frame_index - 1
+                missing = frame_index - self.last_frame_index - 1
+                self.gaps += missing
+                if self.mode == "state" and missing > self.max_gap:
+                    self.state_resets += 1
+                    self.reset()
         t0 = time.monotonic_ns()
-        self._frames.push(self.preprocess(data))
+        frame = self.preprocess(data)
+        self._frames.push(frame)
+        if self.mode == "state":
+            self._unstepped.append(frame)
         self.preprocess_ns = time.monotonic_ns() - t0
         self.pushed += 1
         self.last_frame_index = frame_index if frame_index >= 0 else None
@@ -339,6 +366,8 @@ class StreamingEstimator:
                 if self._taps_cl:
                     codes = codes.permute(0, 1, 5, 2, 3, 4)
                 y = self._frozen_rest(codes[None]) if self.freeze else self._rest(codes[None])
+            elif self.mode == "state":
+                y = self._step_unstepped()
             elif self.mode == "single":
                 y = self._rest(self._frames.newest()[None])
             else:
@@ -346,6 +375,21 @@ class StreamingEstimator:
         force = float(y.float().reshape(-1)[0])
         self.compute_ns = time.monotonic_ns() - t0
         return force
+
+    def _step_unstepped(self) -> torch.Tensor:
+        """Mode "state": one recurrent step per frame pushed since the last estimate (their
+        input convolutions in one call), then the trunk on the newest state."""
+        if not self._unstepped:  # nothing new since the last estimate: the same state again
+            return self.net.trunk(self._state)
+        frames = torch.stack(self._unstepped)[None]
+        self._unstepped.clear()
+        z = self.net.encode_frames(frames)
+        self.encoded_last = z.shape[1]
+        self.encoded_total += z.shape[1]
+        for t in range(z.shape[1]):
+            self._state = self.net.rnn.step(z[:, t], self._state)
+        self._stepped += z.shape[1]
+        return self.net.trunk(self._state)
 
     def _frozen_rest(self, x: torch.Tensor) -> torch.Tensor:
         """The per-estimate network traced once (TorchScript) on the window's shape and frozen:
@@ -357,7 +401,9 @@ class StreamingEstimator:
 
     @torch.inference_mode()
     def reference(self) -> float:
-        """The untouched model's plain fp32 forward on the current window (the yardstick)."""
+        """The untouched model's plain fp32 forward on the current window (the yardstick). For a
+        stateful model, its window form: `history` steps from a zero state (equal to the stream
+        right after a reset, before any frame beyond the warm-up)."""
         x = self._frames.newest()[None] if self.single else self._frames.window()[None]
         model = self.model.float()
         return float(model(x.float()).reshape(-1)[0])
@@ -381,6 +427,7 @@ class StreamingEstimator:
             "blocks": self.blocks,
             "frozen": self.freeze,
             "threads": torch.get_num_threads(),
+            **({"max_gap": self.max_gap} if self.mode == "state" else {}),
         }
 
 
@@ -416,6 +463,9 @@ def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -
         raise RuntimeError("flops_per_estimate: push a full window first")
     with torch.inference_mode():
         est._encode_pending()  # the window's frames encoded: what follows is one estimate's own
+        if est.mode == "state":  # one estimate of a stream is one new frame's step and trunk
+            est.estimate()
+            est._unstepped.append(est._frames.newest())
         frozen, est.freeze = est.freeze, False  # the counter sees no op inside a frozen graph
         try:
             with FlopCounterMode(display=False) as fc:

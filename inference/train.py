@@ -38,6 +38,7 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from inference import checkpoint, models
 from inference.checkpoint import FORMAT, STATE_FORMAT, CheckpointError, load_model
 from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
+from inference.sequences import TBPTT, Lanes, SequenceForward, predict_stream
 
 __all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TensorBoardUnavailable",
            "TrainConfig", "build_checkpoint", "default_logdir", "load_model", "param_digest",
@@ -112,6 +113,8 @@ class TrainConfig:
     progress: bool = True
     logdir: str | None = None  # TensorBoard event files; None: none written
     logdir_optional: bool = False  # tensorboard missing: warn once and train on (the default dir)
+    tbptt: int = 16  # stateful models: frames per back-propagation segment (inference.sequences)
+    lane_frames: int = 600  # stateful models: frames a lane walks before it restarts from zero
 
 
 def state_path(out: str | Path) -> Path:
@@ -264,13 +267,17 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
         writers.append(writer)
 
     model = models.build(cfg.model, history=cfg.p).to(device)
+    stateful = models.info(cfg.model).stateful
     ema = EMA(model, cfg.ema)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-6)
     drop_last = len(train_set) >= cfg.batch * world
-    if distributed:
+    if distributed and not stateful:
         sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=cfg.seed,
                                      drop_last=drop_last)  # fmt: skip
     steps_per_epoch = max(1, (len(train_set) // world) // cfg.batch if drop_last else 1)
+    if stateful:  # truncated BPTT over lanes walking the experiments (inference.sequences)
+        steps_per_epoch = Lanes(train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
+                                cfg.lane_frames).steps_per_epoch() // world or 1  # fmt: skip
     total = cfg.epochs * steps_per_epoch
     if cfg.max_steps is not None:
         total = min(total, cfg.max_steps)
@@ -282,7 +289,9 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
         checkpoint.apply_state(spath, st, model, opt, ema)
         start_epoch, step, best, history = st["epoch"], st["step"], float(st["best"]), st["history"]
         log(f"resumed from {spath} at epoch {start_epoch}, step {step}")
-    net = nn.parallel.DistributedDataParallel(model) if distributed else model
+    net = SequenceForward(model) if stateful else model
+    net = nn.parallel.DistributedDataParallel(net) if distributed else net
+    tbptt = TBPTT(net)
     eval_model = copy.deepcopy(model)
     loss_fn = nn.MSELoss()
     train_names, val_names = train_set.names, val_set.names if val_set else []
@@ -293,7 +302,10 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
         ema.copy_to(eval_model)
         metrics = {"epoch": epoch, "step": step, "ema_updates": ema.updates, **extra}
         if val_set is not None and len(val_set):
-            y, yhat = predict(eval_model, val_set, device)
+            if stateful:  # as the estimator runs it: each experiment streamed from zero
+                y, yhat, _ = predict_stream(eval_model, val_set, device)
+            else:
+                y, yhat = predict(eval_model, val_set, device)
             metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
             metrics["val_mse"] = float(np.mean((yhat - y) ** 2))
             if len(y) >= 2:  # the paper's relative MAE and Pearson's r (inference.evaluate)
@@ -342,27 +354,36 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
             epoch_losses: list[float] = []
             done_in_epoch = step - epoch * steps_per_epoch
             t_epoch, samples = time.perf_counter(), 0
-            if distributed:
+            if stateful:  # each process its own lanes, drawn from seed, epoch and rank
+                loader = Lanes(train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
+                               cfg.lane_frames, seed=(cfg.seed * 100_003 + epoch) * 64 + rank)  # fmt: skip
+                tbptt.state = None
+            elif distributed:
                 sampler.set_epoch(epoch)
                 order = sampler
             else:
                 g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
                 order = RandomSampler(train_set, generator=g)
-            loader = DataLoader(train_set, cfg.batch, sampler=order, drop_last=drop_last,
-                                num_workers=cfg.workers)  # fmt: skip
+            if not stateful:
+                loader = DataLoader(train_set, cfg.batch, sampler=order, drop_last=drop_last,
+                                    num_workers=cfg.workers)  # fmt: skip
             net.train()
-            for b, (x, y) in enumerate(loader):
+            for b, batch in enumerate(loader):
                 if b < done_in_epoch:  # resumed mid-epoch: replay the same order, skip what ran
                     continue
                 if b >= steps_per_epoch or step >= total:
                     break
+                x = batch[0]
                 opt.zero_grad(set_to_none=True)
-                loss = loss_fn(net(x.to(device)), y.to(device))
+                if stateful:
+                    loss = tbptt.loss(*(t.to(device) for t in batch))
+                else:
+                    loss = loss_fn(net(x.to(device)), batch[1].to(device))
                 loss.backward()
                 opt.step()
                 ema.update(model)
                 step += 1
-                samples += x.shape[0]
+                samples += x.shape[0] * (x.shape[1] if stateful else 1)  # frames for lanes
                 losses.append(loss.item())
                 epoch_losses.append(losses[-1])
                 scalar("train/loss", losses[-1], step)

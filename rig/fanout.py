@@ -78,6 +78,7 @@ class StreamFanout:
         self.image_errors = 0
         self.last_image_error: Exception | None = None
         self.recorder: RecorderSink | None = None  # the open experiment's, None between them
+        self.experiment: int | None = None  # its index, carried in the volume headers
         self.wrench_rate = Rate()
         self.volume_rate = Rate()
         self.last_force_n = 0.0
@@ -123,7 +124,8 @@ class StreamFanout:
             rec.put_volume(vol)
         pub = self.publisher
         if pub is not None:
-            pub.publish("volume", bus.volume_header(vol.frame_index, vol.t_ns), vol.data)
+            header = bus.volume_header(vol.frame_index, vol.t_ns, self.experiment)
+            pub.publish("volume", header, vol.data)
             if self._image_period_ns:
                 self._publish_image(pub, vol)
 

@@ -101,6 +101,7 @@ def _check_fields(topic: str, header: dict) -> None:
     _str_field(header, "src", required=False)
     if topic == "volume":
         _int_field(header, "frame_index", 0)
+        _int_field(header, "experiment", 0, required=False)
     elif topic == "estimate":
         _int_field(header, "frame_index")
         _int_field(header, "horizon", 0)
@@ -240,8 +241,13 @@ class Message(NamedTuple):
 # Topic headers (docs/design.md, The bus). Each returns the header dict for Publisher.publish.
 
 
-def volume_header(frame_index: int, t_ns: int) -> dict:
-    return {"t_ns": int(t_ns), "frame_index": int(frame_index)}
+def volume_header(frame_index: int, t_ns: int, experiment: int | None = None) -> dict:
+    """`experiment`: the index of the experiment being recorded (none between experiments): a
+    live estimator starts its window or state afresh when it changes."""
+    h = {"t_ns": int(t_ns), "frame_index": int(frame_index)}
+    if experiment is not None:
+        h["experiment"] = int(experiment)
+    return h
 
 
 def wrench_header(

@@ -428,7 +428,7 @@ class Procedure:
         rec.start()
         if self.safety.monitor is not None:
             self.safety.monitor.reset_peak()
-        self.fanout.recorder = rec
+        self.fanout.recorder, self.fanout.experiment = rec, plan.index
         result = ExperimentResult(plan.index, path, "recording", plan=plan)
         rec.put_event(time.monotonic_ns(), "start", f"experiment {plan.index}: {plan.kind}")
         self.fanout.publish_event("start", f"experiment {plan.index} -> {path}")
@@ -520,7 +520,7 @@ class Procedure:
 
     def finish(self, result: ExperimentResult, status: str) -> None:
         """Close the open experiment's file with `status`; the result gets its counts."""
-        rec, self.fanout.recorder = self.fanout.recorder, None
+        rec, self.fanout.recorder, self.fanout.experiment = self.fanout.recorder, None, None
         result.status = status
         result.trip = self.latch.tripped
         result.peak_n = self.safety.peak_n

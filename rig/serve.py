@@ -17,6 +17,10 @@ Estimator protocol (duck-typed; the real one is `inference.runtime.StreamingEsti
     ready() -> bool        True once a full window is held
     estimate() -> float    force (N) for the newest window (expensive)
 
+A volume whose header's `experiment` differs from the one before (a new experiment starts, or
+the session is between experiments) resets the estimator first, so no window or recurrent state
+carries over from one experiment to the next (`experiment_resets` in the stats).
+
 Only the last `history` volumes of a drained batch are pushed: older ones would leave the window
 before the estimate and cannot change them (they still count as received and skipped).
 
@@ -124,6 +128,8 @@ class EstimateService:
         self.seq = 0
         self.volumes = 0  # volumes received
         self.pushed = 0
+        self.experiment: int | None = None  # the experiment of the newest volume (its header)
+        self.experiment_resets = 0  # estimator resets because the experiment changed
         self.skipped = 0  # volumes received but not the newest of any estimate
         self.pending = 0  # received since the last estimate
         self.warmup = 0  # received while the estimator's window was not yet full
@@ -203,6 +209,13 @@ class EstimateService:
         self.pending += n
         pushed = None
         for m in batch:
+            experiment = m.header.get("experiment")
+            if experiment != self.experiment:  # a new experiment: no window or state carries over
+                self.experiment = experiment
+                reset = getattr(self.estimator, "reset", None)
+                if callable(reset):
+                    reset()
+                    self.experiment_resets += 1
             try:
                 self.estimator.push(m.array, m.header["frame_index"], m.header["t_ns"])
             except Exception as e:  # this volume is refused, the service goes on
@@ -283,6 +296,7 @@ class EstimateService:
             "gaps": self.sub.gaps.get("volume", 0),
             "reconnects": getattr(self.sub, "reconnects", 0),  # a part over one volume's size
             "max_batch": self.max_batch,
+            "experiment_resets": self.experiment_resets,
             "latency_ms": percentiles_ms(self.latency_ns),
             "compute_ms": percentiles_ms(self.compute_ns),
         }

@@ -329,3 +329,21 @@ def test_help_documents_every_exit_code(capsys):
     readme = (ROOT / "README.md").read_text()
     for code in cli.EXIT_CODES:
         assert f"| {code} |" in readme
+
+
+@pytest.mark.parametrize(
+    "option, address, says",
+    [
+        ("--bus-in", "tcp://127.0.0.1", "no port"),
+        ("--bus-in", "http://127.0.0.1:5555", "scheme 'http'"),
+        ("--bus-out", "tcp://127.0.0.1:99999", "port 99999"),
+    ],
+)
+def test_serve_refuses_a_bad_bus_address_when_it_parses_the_command_line(
+    tmp_path, option, address, says
+):
+    """Before the checkpoint is read (it does not exist here) and before ZeroMQ sees it."""
+    r = rig("serve", "--checkpoint", tmp_path / "missing.pt", option, address, cwd=tmp_path)
+    assert r.returncode == CONFIG, r.stderr
+    assert option in r.stderr and says in r.stderr and "Traceback" not in r.stderr
+    assert "missing.pt" not in r.stderr

@@ -15,9 +15,9 @@ from inference.models.recurrent import RecurrentLayer
 
 EXPECTED_NAMES = [
     "resnet4d", "facresnet4d", "resnet3d-gru", "resnet3d-lstm", "cgru-resnet3d", "clstm-resnet3d",
-    "resnet3d-st", "resnet3d-st-w", "resnet3d-st-d", "facresnet3d-st", "resnet2d-gru",
-    "resnet2d-lstm", "cgru-resnet2d", "clstm-resnet2d", "resnet3d-s", "resnet3d-s-w",
-    "resnet3d-s-d", "resnet2d-s", "resnet2d-s-w", "resnet2d-s-d",
+    "cgru-resnet3d-stream", "resnet3d-st", "resnet3d-st-w", "resnet3d-st-d", "facresnet3d-st",
+    "resnet2d-gru", "resnet2d-lstm", "cgru-resnet2d", "clstm-resnet2d", "cgru-resnet2d-stream",
+    "resnet3d-s", "resnet3d-s-w", "resnet3d-s-d", "resnet2d-s", "resnet2d-s-w", "resnet2d-s-d",
 ]  # fmt: skip
 
 
@@ -210,6 +210,8 @@ STATE_KEYS = {
     "resnet3d-s": "c5c030177f48aaa8", "resnet3d-s-w": "c79a8a7be930030a",
     "resnet3d-s-d": "6474d3778979e7c7", "resnet2d-s": "18fee511fb2d9ac9",
     "resnet2d-s-w": "58d96f99d8e3ee77", "resnet2d-s-d": "5929575ab6bb8de8",
+    # the streams are their windowed siblings' networks: the same weights load into either
+    "cgru-resnet3d-stream": "fba674a9d09e3e5b", "cgru-resnet2d-stream": "19e948aa1e131b82",
 }  # fmt: skip
 
 

@@ -288,3 +288,36 @@ def test_volumes_the_estimator_refuses_are_counted_and_the_service_goes_on(rig_b
     assert svc.stats()["rejected"] == {"estimator": 2}
     assert any("estimator refused it (RuntimeError: cannot preprocess" in ln for ln in lines)
     assert svc.seq + svc.skipped + svc.warmup + svc.refused == len(values)
+
+
+class ResettableWindowMeanTestEstimator(WindowMeanTestEstimator):
+    def reset(self) -> None:
+        self.window.clear()
+
+
+def test_a_new_experiment_in_the_volume_headers_resets_the_window_before_it(rig_bus):
+    """No window (or recurrent state) carries over from one experiment to the next."""
+    vol_pub, closers = rig_bus
+    est = ResettableWindowMeanTestEstimator(history=3)
+    svc, est_sub = start_service(vol_pub, closers, est)
+    plan = [None] * 5 + [0] * 10 + [None] * 5 + [1] * 10  # between, exp 0, between, exp 1
+    for i, experiment in enumerate(plan):
+        vol_pub.publish("volume", bus.volume_header(i, time.monotonic_ns(), experiment), volume(i))
+        time.sleep(1 / 60)
+    estimates = collect(est_sub, lambda: svc.volumes >= len(plan))
+    assert svc.experiment_resets == 3 and svc.stats()["experiment_resets"] == 3
+    for e in estimates:  # every window lies inside one stretch of the plan
+        fi = e["frame_index"]
+        assert len(set(plan[fi - 2 : fi + 1])) == 1, fi
+    # the warm-up after each change: at least 2 volumes of each of the 4 stretches unestimated
+    assert svc.warmup >= 4 * (est.history - 1)
+    assert svc.warmup + svc.seq + svc.skipped + svc.sub.gaps.get("volume", 0) == len(plan)
+
+
+def test_volume_headers_refuse_an_experiment_that_is_not_a_non_negative_integer():
+    from rig.messages import MalformedMessage, _check_fields
+
+    _check_fields("volume", {"t_ns": 1, "frame_index": 0, "experiment": 2})
+    for bad in (-1, "2", 1.5, True):
+        with pytest.raises(MalformedMessage, match="experiment"):
+            _check_fields("volume", {"t_ns": 1, "frame_index": 0, "experiment": bad})

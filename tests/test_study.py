@@ -283,8 +283,11 @@ def test_a_recipe_records_its_dataset_once_and_reuses_it(tmp_path, monkeypatch):
     r = recipes.RECIPES["mock-2d"]
     data, truth = recipes.dataset(r, tmp_path)
     assert len(calls) == 1 and calls[0][3:5] == ["session", "--mock"]
-    for flag, value in (("--seed", "2020"), ("--experiments", "10"), ("--trajectory", "spline")):
+    for flag, value in (("--seed", "2020"), ("--experiments", "10"), ("--trajectory", "spline"),
+                        ("--calibrate", "tool,surface,latency")):  # fmt: skip
         assert calls[0][calls[0].index(flag) + 1] == value
+    config = Path(calls[0][calls[0].index("--config") + 1]).read_text()
+    assert "depth_max_mm = 2.5" in config  # the plans stay below the force limit
     assert recipes.dataset(r, tmp_path) == (data, truth) and len(calls) == 1  # reused
     other, _ = recipes.dataset(replace(r, seed=7), tmp_path)  # other settings: another folder
     assert other != data and len(calls) == 2
@@ -331,3 +334,17 @@ def test_a_second_study_in_the_same_folder_is_refused_while_the_first_runs(data,
     with runs._folder_lock(tmp_path):
         assert (tmp_path / ".lock").read_text() == str(os.getpid())
     assert not (tmp_path / ".lock").exists()
+
+
+def test_only_a_stateful_models_runs_carry_and_pass_the_tbptt_length(data, tmp_path):
+    """Runs of the other models keep the key they had before the setting existed."""
+    settings = runs.Settings(models=("cgru-resnet2d", "cgru-resnet2d-stream"), folds=2, tbptt=5)
+    study = runs.plan([str(data)], settings, tmp_path)
+    specs = {r.model: runs.run_spec(study, r) for r in study.runs if r.fold == 0}
+    window, stream = specs["cgru-resnet2d"], specs["cgru-resnet2d-stream"]
+    assert "tbptt" not in window["key"] and stream["key"]["tbptt"] == 5
+    before = runs.plan([str(data)], runs.Settings(models=("cgru-resnet2d",), folds=2), tmp_path)
+    assert runs.run_spec(before, before.runs[0])["digest"] == window["digest"]
+    cmd = runs.train_command(stream, tmp_path)
+    assert cmd[cmd.index("--tbptt") + 1] == "5"
+    assert "--tbptt" not in runs.train_command(window, tmp_path)

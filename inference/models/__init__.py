@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from torch import nn
 
 from .conv4d import Conv4d, pool4d
-from .resnet import CNNRNN, ConvRNNResNet, ForceModel, ResNet4D, ResNetS, ResNetST
+from .resnet import CNNRNN, ConvGRUStream, ConvRNNResNet, ForceModel, ResNet4D, ResNetS, ResNetST
 
 WIDE = {"c": 32}
 DEEP = {"sizes": (2, 3, 4)}
@@ -30,13 +30,17 @@ class ModelInfo:
     (`inference.preprocess.model_frame`); temporal: it takes a window of frames (not only the
     newest); family: the model class; frame_stem: its first layers work on each frame alone
     (`encode_frames` / `forward_encoded`); tap_stem: its stem is a Conv4d whose temporal taps a
-    streaming estimator caches per frame (`stem.fold` / `stem.combine`, then `trunk`)."""
+    streaming estimator caches per frame (`stem.fold` / `stem.combine`, then `trunk`);
+    stateful: it runs as a stream, one recurrent step per frame with the state carried
+    (`forward_sequence`; trained by truncated back-propagation through time, and its history p
+    is the warm-up after a reset rather than a window)."""
 
     name: str
     family: str
     input_kind: str
     frame_stem: bool = False
     tap_stem: bool = False
+    stateful: bool = False
 
     @property
     def temporal(self) -> bool:
@@ -48,8 +52,8 @@ class ModelInfo:
         return (base + one, "pseudo" + one) if base == "volume" else (base + one,)
 
 
-def _info(name, family, kind, frame_stem=False, tap_stem=False, build=None):
-    return ModelInfo(name, family.__name__, kind, frame_stem, tap_stem), build
+def _info(name, family, kind, frame_stem=False, tap_stem=False, build=None, stateful=False):
+    return ModelInfo(name, family.__name__, kind, frame_stem, tap_stem, stateful), build
 
 
 _TABLE = [
@@ -59,6 +63,8 @@ _TABLE = [
     _info("resnet3d-lstm", CNNRNN, "volume", True, build=lambda: CNNRNN(3, "lstm")),
     _info("cgru-resnet3d", ConvRNNResNet, "volume", True, build=lambda: ConvRNNResNet(3, "gru")),
     _info("clstm-resnet3d", ConvRNNResNet, "volume", True, build=lambda: ConvRNNResNet(3, "lstm")),
+    _info("cgru-resnet3d-stream", ConvGRUStream, "volume", True, build=lambda: ConvGRUStream(3),
+          stateful=True),
     _info("resnet3d-st", ResNetST, "depth", build=lambda: ResNetST()),
     _info("resnet3d-st-w", ResNetST, "depth", build=lambda: ResNetST(**WIDE)),
     _info("resnet3d-st-d", ResNetST, "depth", build=lambda: ResNetST(**DEEP)),
@@ -67,6 +73,8 @@ _TABLE = [
     _info("resnet2d-lstm", CNNRNN, "depth", True, build=lambda: CNNRNN(2, "lstm")),
     _info("cgru-resnet2d", ConvRNNResNet, "depth", True, build=lambda: ConvRNNResNet(2, "gru")),
     _info("clstm-resnet2d", ConvRNNResNet, "depth", True, build=lambda: ConvRNNResNet(2, "lstm")),
+    _info("cgru-resnet2d-stream", ConvGRUStream, "depth", True, build=lambda: ConvGRUStream(2),
+          stateful=True),
     _info("resnet3d-s", ResNetS, "volume1", build=lambda: ResNetS(3)),
     _info("resnet3d-s-w", ResNetS, "volume1", build=lambda: ResNetS(3, **WIDE)),
     _info("resnet3d-s-d", ResNetS, "volume1", build=lambda: ResNetS(3, **DEEP)),

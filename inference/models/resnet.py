@@ -32,6 +32,7 @@ class ForceModel(nn.Module):
     input_kind = "volume"
     frame_stem = False
     tap_stem = False
+    stateful = False  # runs as a stream with its state carried (ConvGRUStream)
 
     def encode_frames(self, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError(f"{type(self).__name__} has no per-frame first layers")
@@ -152,10 +153,46 @@ class ConvRNNResNet(ForceModel):
     def encode_frames(self, x: torch.Tensor) -> torch.Tensor:
         return self.rnn.project(x.unsqueeze(2))
 
-    def forward_encoded(self, z: torch.Tensor) -> torch.Tensor:
-        h = self.rnn.recur(z)[:, -1]
+    def trunk(self, h: torch.Tensor) -> torch.Tensor:
+        """Hidden states (N, hidden, *spatial) -> (N,) forces: the ResNet after the cell."""
         f = self.stages(self.stem(h))
         return self.fc(f.flatten(2).mean(-1)).squeeze(-1)
+
+    def forward_encoded(self, z: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.rnn.recur(z)[:, -1])
+
+
+class ConvGRUStream(ConvRNNResNet):
+    """cgru-resnet3d-stream (and its 2D sibling): the convGRU-ResNet network run as a stream.
+    One recurrent step per new frame, with the hidden state carried from frame to frame, instead
+    of the window's p steps from a zero state: about a sixth of the work per estimate at p = 6.
+
+    `forward(x)` is the window form (p steps from zero, the force of the newest frame), so the
+    model still fits every windowed tool; `forward_sequence` is what training (truncated
+    back-propagation through time, `inference.sequences`) and the streaming estimator run.
+    """
+
+    stateful = True
+
+    def __init__(self, dims: int, **kw) -> None:
+        super().__init__(dims, "gru", **kw)
+
+    def forward_sequence(
+        self, x: torch.Tensor, state: torch.Tensor | None = None, keep: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames x (B, T, *frame) from the carried `state` (B, hidden, *spatial; None: zero) ->
+        (forces (B, T), the state after the last frame). `keep` (B,) bool: lanes whose state
+        carries on; False resets that lane to the zero state first (a new experiment or a gap).
+        """
+        z = self.encode_frames(x)
+        if state is not None and keep is not None:
+            state = state * keep.to(state.dtype).view(-1, *(1,) * (state.dim() - 1))
+        hidden = []
+        for t in range(z.shape[1]):
+            state = self.rnn.step(z[:, t], state)
+            hidden.append(state)
+        h = torch.stack(hidden, dim=1)
+        return self.trunk(h.flatten(0, 1)).view(h.shape[:2]), state
 
 
 class ResNetST(ForceModel):

@@ -21,13 +21,15 @@ import time
 
 import numpy as np
 
-MODELS = ("resnet4d", "cgru-resnet3d")
+MODELS = ("resnet4d", "cgru-resnet3d")  # the paper's two, measured by default
+STREAM = ("cgru-resnet3d-stream",)  # its naive reference: the window form's plain forward
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--model", nargs="+", choices=MODELS, default=list(MODELS), help="one or both models"
-    )
+        "--model", nargs="+", choices=MODELS + STREAM, default=list(MODELS),
+        help="models to measure (default: the paper's two)",
+    )  # fmt: skip
     parser.add_argument("--checkpoint", help="a trained checkpoint instead of a random-init model")
     parser.add_argument("--data", help="a recorded experiment file (HDF5) to replay")
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of replay")
@@ -72,24 +74,34 @@ def recorded_session(path: str, n: int = 240) -> list[np.ndarray]:
         return [np.ascontiguousarray(vol[i]) for i in range(min(n, vol.shape[0]))]
 
 
-def bf16_peak_flops(seconds: float = 1.5, n: int = 2048) -> float:
-    """This CPU's bf16 matrix-multiply throughput (FLOP/s) on all its cores: best of repeated
-    n^3 products."""
+def peak_precision() -> str:
+    """The precision the estimator multiplies in on this CPU, and so the peak to hold it to:
+    bf16 where the CPU has AMX (`inference.runtime.amx_available`), fp32 elsewhere (bf16
+    without hardware for it is emulated, and its peak says nothing about the estimator)."""
+    from inference.runtime import amx_available
+
+    return "bf16" if amx_available() else "fp32"
+
+
+def bf16_peak_flops(seconds: float = 1.5, n: int = 2048, precision: str | None = None) -> float:
+    """This CPU's matrix-multiply throughput (FLOP/s) on all its cores in `precision` (default
+    `peak_precision()`): best of repeated n^3 products."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(os.cpu_count() or 1)
     try:
-        return _matmul_best(n, seconds)
+        return _matmul_best(n, seconds, precision or peak_precision())
     finally:
         torch.set_num_threads(threads)
 
 
-def _matmul_best(n: int, seconds: float) -> float:
+def _matmul_best(n: int, seconds: float, precision: str = "bf16") -> float:
     import torch
 
-    a = torch.randn(n, n, dtype=torch.bfloat16)
-    b = torch.randn(n, n, dtype=torch.bfloat16)
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a = torch.randn(n, n, dtype=dtype)
+    b = torch.randn(n, n, dtype=dtype)
     with torch.inference_mode():
         a @ b
         best = float("inf")
@@ -368,7 +380,7 @@ def _one_model(args, name: str | None, volumes, source: str) -> list[str]:
         f"- FLOPs: {flops['estimate'] / 1e9:.3f} GFLOP per estimate plus "
         f"{flops['push'] / 1e9:.3f} GFLOP per pushed volume (preprocessing included); the plain "
         f"forward of the window is {flops['window_forward'] / 1e9:.3f} GFLOP.",
-        f"- bf16 matmul peak of this CPU, measured in this run (2048^3, {os.cpu_count()} "
+        f"- {peak_precision()} matmul peak of this CPU, measured in this run (2048^3, {os.cpu_count()} "
         f"threads): {peak / 1e9:.0f} GFLOP/s; the estimator reaches {achieved / 1e9:.0f} "
         f"GFLOP/s = **{100 * achieved / peak:.1f} % of peak** (the FLOPs of an estimate with "
         f"its {fast['encoded_per_estimate']:.2f} newly encoded frames on average / compute p50).",

@@ -259,7 +259,7 @@ def peak_and_flops(estimate: Path) -> dict:
     import torch
 
     from inference.runtime import StreamingEstimator, flops_per_estimate
-    from rig.bench.serve import bf16_peak_flops, sine_session
+    from rig.bench.serve import bf16_peak_flops, peak_precision, sine_session
 
     est = StreamingEstimator.from_checkpoint(estimate, "cpu")
     vols = sine_session(n=est.history)
@@ -269,6 +269,7 @@ def peak_and_flops(estimate: Path) -> dict:
     return {
         "flops": f["estimate"] + f["push"],
         "peak": bf16_peak_flops(),
+        "precision": peak_precision(),
         "describe": est.describe(),
         "torch": torch.__version__,
     }
@@ -466,10 +467,11 @@ def _budgets(results, alone, peak) -> list[str]:
             if c.size:
                 frac = peak["flops"] / (pct(c, 50) / 1e3) / peak["peak"]
                 out.append(
-                    f"- estimator >= 25 % of the bf16 peak ({name}): {_ok(frac >= 0.25)} "
+                    f"- estimator >= 25 % of the {peak['precision']} peak ({name}): "
+                    f"{_ok(frac >= 0.25)} "
                     f"({100 * frac:.1f} %: {peak['flops'] / 1e9:.3f} GFLOP per estimate with "
                     f"one new frame in {pct(c, 50):.2f} ms p50; peak {peak['peak'] / 1e9:.0f} "
-                    "GFLOP/s, a 2048^3 bf16 matmul on all cores, measured in this run before "
+                    f"GFLOP/s, a 2048^3 {peak['precision']} matmul on all cores, measured in this run before "
                     "the sessions: a loaded machine lowers it, and raises this fraction)"
                 )
         d = peak["describe"]

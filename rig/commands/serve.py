@@ -17,12 +17,32 @@ class EstimatorUnavailable(RuntimeError):
     """inference.runtime (or its StreamingEstimator) cannot be imported."""
 
 
+def _endpoint(*forms: str):
+    """An argparse type: a bus address of `forms` (rig.rules), refused at parse time with what is
+    wrong with it (exit status 2) rather than by ZeroMQ after the checkpoint is loaded."""
+    from rig.rules import address
+
+    rule = address(*forms)
+
+    def parse(text: str) -> str:
+        problem = rule.problem(text)
+        if problem:
+            raise argparse.ArgumentTypeError(f"{text!r}: {problem}")
+        return text
+
+    return parse
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="trained model checkpoint (.pt)")
-    parser.add_argument("--bus-in", help="where volumes are published (default: [bus] endpoint)")
     parser.add_argument(
-        "--bus-out", help="where estimates are published (default: [bus] estimate_endpoint)"
-    )
+        "--bus-in", type=_endpoint("tcp", "ipc", "inproc"),
+        help="where volumes are published (default: [bus] endpoint)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--bus-out", type=_endpoint("tcp-bind", "ipc", "inproc"),
+        help="where estimates are published (default: [bus] estimate_endpoint)",
+    )  # fmt: skip
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:0, ...")
     parser.add_argument("--config", help="rig TOML file merged over the default")
     parser.add_argument("--status-interval", type=float, help="seconds between status lines")

@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--p", type=int, default=6, help="history: frames per window")
     parser.add_argument("--f", type=int, default=0, help="horizon: frames ahead of the window")
     parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--tbptt", type=int, default=16,
+                        help="*-stream models: frames per back-propagation segment")  # fmt: skip
     parser.add_argument("--lr", type=float, default=5e-5)
     parser.add_argument("--val", type=int, default=0,
                         help="training experiments per fold kept for checkpoint selection "
@@ -75,6 +77,7 @@ def _settings(args: argparse.Namespace, recipe):
         models=tuple(models), folds=pick(args.folds, "folds", 5), seeds=pick(args.seeds, "seeds", 1),
         max_steps=max_steps, epochs=args.epochs or 100, p=args.p, f=args.f, batch=args.batch,
         lr=args.lr, val=args.val, nproc=args.nproc, device=pick(args.device, "device", "cpu"),
+        tbptt=args.tbptt,
     )  # fmt: skip
 
 

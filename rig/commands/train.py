@@ -19,7 +19,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--data", nargs="+", required=True, help="experiment files or folders")
     parser.add_argument("--model", required=True, choices=NAMES)
-    parser.add_argument("--p", type=int, default=6, help="history: frames per window")
+    parser.add_argument(
+        "--p", type=int, default=6,
+        help="history: frames per window (a stateful *-stream model: warm-up frames after a reset)",
+    )  # fmt: skip
     parser.add_argument("--f", type=int, default=0, help="horizon: frames ahead of the window")
     parser.add_argument("--epochs", type=int, default=100)
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
@@ -49,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TensorBoard event files (default: <out stem>.tb beside --out)",
     )
     parser.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard logs")
+    parser.add_argument(
+        "--tbptt", type=int, default=16,
+        help="a *-stream model: frames per truncated back-propagation segment (docs/training.md)",
+    )  # fmt: skip
 
 
 def held_out_fold(data: list[str], folds: int | None, fold: int | None) -> tuple[list, list]:
@@ -97,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device, val=args.val, resume=args.resume, pseudo=args.pseudo,
         val_every=args.val_every, cache_dir=args.cache_dir, workers=args.workers,
         progress=not args.no_progress, logdir=logdir, logdir_optional=optional,
+        tbptt=args.tbptt,
     )  # fmt: skip
     # --resume with a state that is not ours raises inference.checkpoint.CheckpointError (nothing
     # in it runs); rig.cli prints it as one line, exit status 3

@@ -31,6 +31,12 @@ class Recipe:
     duration_s: float = 20.0
     trajectory: str = "spline"
     seed: int = 2020  # the session's experiment draws (docs/study.md)
+    # the mock hides its tool, surface and OCT latency from the stack like a real rig: the
+    # recording calibrates first, as a lab would (docs/calibration.md), so the labels are true
+    calibrate: str = "tool,surface,latency"
+    # the mock material reaches the 1.5 N force limit near 3 mm: plans to 2.5 mm keep every
+    # experiment whole (a plan that trips the limit is cut short, and the dataset refused)
+    depth_max_mm: float = 2.5
     folds: int = 5
     seeds: int = 1
     max_steps: int = 4000
@@ -39,7 +45,8 @@ class Recipe:
 
     def data_key(self) -> dict:
         return {k: v for k, v in asdict(self).items()
-                if k in ("experiments", "duration_s", "trajectory", "seed")}  # fmt: skip
+                if k in ("experiments", "duration_s", "trajectory", "seed", "calibrate",
+                         "depth_max_mm")}  # fmt: skip
 
 
 RECIPES: dict[str, Recipe] = {
@@ -101,6 +108,11 @@ def dataset(recipe: Recipe, root: str | Path | None = None) -> tuple[list[str], 
            str(recipe.experiments), "--duration", str(recipe.duration_s), "--trajectory",
            recipe.trajectory, "--seed", str(recipe.seed), "--out", str(folder),
            "--session-id", "data", "--truth", str(truth), "--quiet"]  # fmt: skip
+    if recipe.calibrate:
+        cmd += ["--calibrate", recipe.calibrate]
+    config = folder / "session.toml"  # the recipe's settings over the default
+    config.write_text(f"[session]\ndepth_max_mm = {recipe.depth_max_mm}\n")
+    cmd += ["--config", str(config)]
     print(f"recording the {recipe.name} dataset into {folder}: {' '.join(cmd[3:])}", flush=True)
     rc = subprocess.call(cmd)
     if rc != 0:
@@ -108,7 +120,8 @@ def dataset(recipe: Recipe, root: str | Path | None = None) -> tuple[list[str], 
                            f"{folder} is left for inspection and recorded again next time")  # fmt: skip
     incomplete = _incomplete(data, recipe.experiments)
     if incomplete:
-        raise RecordingFailed(f"recording the {recipe.name} dataset: {incomplete} (a loaded CPU "
-                           f"can starve the mock's streams); it is recorded again next time")  # fmt: skip
+        raise RecordingFailed(f"recording the {recipe.name} dataset: {incomplete} (a stale-stream "
+                           f"stop: a loaded CPU starved the streams; a force-limit stop: a plan "
+                           f"too deep for the material); it is recorded again next time")  # fmt: skip
     marker.write_text(json.dumps({"recipe": recipe.data_key(), "command": cmd[3:]}, indent=2))
     return [str(data)], str(truth)

@@ -59,14 +59,20 @@ class Settings:
     val: int = 0  # training experiments per fold kept out for checkpoint selection
     nproc: int = 1  # processes per run (torchrun, DistributedDataParallel; --batch per process)
     device: str = "cpu"
+    tbptt: int = 16  # stateful (*-stream) models: frames per back-propagation segment
 
-    def run_key(self) -> dict:
-        """The settings one run depends on (not the model list, the seed count or the device)."""
+    def run_key(self, model: str | None = None) -> dict:
+        """The settings one run of `model` depends on (not the model list, the seed count or
+        the device; `tbptt` only for a stateful model)."""
+        from inference.models import info
+
         d = asdict(self)
         for k in ("models", "seeds", "device"):
             d.pop(k)
         if d["nproc"] == 1:  # the default adds nothing to the key (older runs stay valid)
             d.pop("nproc")
+        if model is None or not info(model).stateful:
+            d.pop("tbptt")
         return d
 
 
@@ -145,6 +151,8 @@ def plan(data: Sequence[str], settings: Settings, out: str | Path) -> Study:
         raise StudyError(f"--seeds {settings.seeds}: need at least 1")
     if settings.max_steps is not None and settings.max_steps < 1:
         raise StudyError(f"--max-steps {settings.max_steps}: need at least 1")
+    if settings.tbptt < 1:
+        raise StudyError(f"--tbptt {settings.tbptt}: need at least 1")
     if settings.nproc < 1:
         raise StudyError(f"--nproc {settings.nproc}: need at least 1")
     if settings.epochs < 1:
@@ -178,7 +186,8 @@ def run_spec(study: Study, run: Run) -> dict:
     """What the worker reads (run.json), and what a finished run must match to be reused."""
     s = study.settings
     key = {"model": run.model, "fold": run.fold, "seed": run.seed, "folds": s.folds,
-           "data": study.data, "test": list(run.test), "val": list(run.val), **s.run_key()}  # fmt: skip
+           "data": study.data, "test": list(run.test), "val": list(run.val),
+           **s.run_key(run.model)}  # fmt: skip
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return {"key": key, "digest": digest, "ids": {p: study.ids[p] for p in study.data},
             "device": s.device, "cache_dir": str(study.out / "cache")}  # fmt: skip
@@ -217,6 +226,8 @@ def train_command(spec: dict, run_dir: Path) -> list[str]:
         cmd += ["--max-steps", str(k["max_steps"])]
     if k["val"]:
         cmd += ["--val", *k["val"]]
+    if "tbptt" in k:
+        cmd += ["--tbptt", str(k["tbptt"])]
     return cmd
 
 
