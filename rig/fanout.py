@@ -78,7 +78,8 @@ class StreamFanout:
         self.image_errors = 0
         self.last_image_error: Exception | None = None
         self.recorder: RecorderSink | None = None  # the open experiment's, None between them
-        self.experiment: int | None = None  # its index, carried in the volume headers
+        # the experiment under way, from its approach until the next one's: in the volume headers
+        self.experiment: int | None = None
         self.wrench_rate = Rate()
         self.volume_rate = Rate()
         self.last_force_n = 0.0

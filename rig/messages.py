@@ -242,8 +242,8 @@ class Message(NamedTuple):
 
 
 def volume_header(frame_index: int, t_ns: int, experiment: int | None = None) -> dict:
-    """`experiment`: the index of the experiment being recorded (none between experiments): a
-    live estimator starts its window or state afresh when it changes."""
+    """`experiment`: the index of the session's experiment under way, from its approach on (none
+    before the first): a live estimator starts its window or state afresh when it changes."""
     h = {"t_ns": int(t_ns), "frame_index": int(frame_index)}
     if experiment is not None:
         h["experiment"] = int(experiment)

@@ -406,6 +406,7 @@ class Procedure:
         """Approach, tare, find contact, record the trajectory; the result has the status."""
         cfg = self.cfg
         self.check_space(plan)
+        self.fanout.experiment = plan.index  # the volumes say so from the approach on
         above = self.pose_above(plan)
         self.hexapod.set_velocity(cfg["hexapod"]["max_velocity"])
         self.move_and_wait(above)
@@ -428,7 +429,7 @@ class Procedure:
         rec.start()
         if self.safety.monitor is not None:
             self.safety.monitor.reset_peak()
-        self.fanout.recorder, self.fanout.experiment = rec, plan.index
+        self.fanout.recorder = rec
         result = ExperimentResult(plan.index, path, "recording", plan=plan)
         rec.put_event(time.monotonic_ns(), "start", f"experiment {plan.index}: {plan.kind}")
         self.fanout.publish_event("start", f"experiment {plan.index} -> {path}")
@@ -520,7 +521,7 @@ class Procedure:
 
     def finish(self, result: ExperimentResult, status: str) -> None:
         """Close the open experiment's file with `status`; the result gets its counts."""
-        rec, self.fanout.recorder, self.fanout.experiment = self.fanout.recorder, None, None
+        rec, self.fanout.recorder = self.fanout.recorder, None
         result.status = status
         result.trip = self.latch.tripped
         result.peak_n = self.safety.peak_n

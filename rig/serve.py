@@ -17,8 +17,8 @@ Estimator protocol (duck-typed; the real one is `inference.runtime.StreamingEsti
     ready() -> bool        True once a full window is held
     estimate() -> float    force (N) for the newest window (expensive)
 
-A volume whose header's `experiment` differs from the one before (a new experiment starts, or
-the session is between experiments) resets the estimator first, so no window or recurrent state
+A volume whose header's `experiment` differs from the one before (the session's next
+experiment begins its approach) resets the estimator first, so no window or recurrent state
 carries over from one experiment to the next (`experiment_resets` in the stats).
 
 Only the last `history` volumes of a drained batch are pushed: older ones would leave the window

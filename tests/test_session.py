@@ -262,6 +262,10 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(mock
     by = {t: [(h, shape) for tt, h, shape in got if tt == t] for t in bus.TOPICS}
     assert len(by["volume"]) > 120 and by["volume"][0][1] == (32, 32, 430)
     assert {"frame_index", "t_ns", "seq"} <= set(by["volume"][0][0])
+    # the experiment under way rides on every volume from its approach on (a live estimator
+    # resets when it changes); the volumes before it (the session's reference) carry none
+    assert {h.get("experiment") for h, _ in by["volume"]} <= {None, 0}
+    assert by["volume"][-1][0]["experiment"] == 0
     w, shape = by["wrench"][-1]
     assert shape == (6,) and len(w["tip"]) == 3
     assert w["force_n"] == pytest.approx(float(np.linalg.norm(w["tip"])))
