@@ -111,6 +111,7 @@ class _Ring:
 
 MODES = ("stem-taps", "frames", "single", "window", "state")
 MAX_GAP = 3  # a stateful model's state is reset after more missing frames than this (50 ms)
+MAX_UNSTEPPED = 64  # frames a stateful model holds unstepped before push() steps them itself
 
 
 class StreamingEstimator:
@@ -314,6 +315,8 @@ class StreamingEstimator:
         self._frames.push(frame)
         if self.mode == "state":
             self._unstepped.append(frame)
+            if len(self._unstepped) >= MAX_UNSTEPPED:  # pushed without estimates: bounded
+                self._advance()
         self.preprocess_ns = time.monotonic_ns() - t0
         self.pushed += 1
         self.last_frame_index = frame_index if frame_index >= 0 else None
@@ -379,17 +382,22 @@ class StreamingEstimator:
     def _step_unstepped(self) -> torch.Tensor:
         """Mode "state": one recurrent step per frame pushed since the last estimate (their
         input convolutions in one call), then the trunk on the newest state."""
+        self.encoded_last = self._advance()
+        return self.net.trunk(self._state)
+
+    def _advance(self) -> int:
+        """Mode "state": step the frames pushed and not stepped yet; how many."""
         if not self._unstepped:  # nothing new since the last estimate: the same state again
-            return self.net.trunk(self._state)
+            return 0
         frames = torch.stack(self._unstepped)[None]
         self._unstepped.clear()
-        z = self.net.encode_frames(frames)
-        self.encoded_last = z.shape[1]
+        with self._precision():
+            z = self.net.encode_frames(frames)
+            for t in range(z.shape[1]):
+                self._state = self.net.rnn.step(z[:, t], self._state)
         self.encoded_total += z.shape[1]
-        for t in range(z.shape[1]):
-            self._state = self.net.rnn.step(z[:, t], self._state)
         self._stepped += z.shape[1]
-        return self.net.trunk(self._state)
+        return z.shape[1]
 
     def _frozen_rest(self, x: torch.Tensor) -> torch.Tensor:
         """The per-estimate network traced once (TorchScript) on the window's shape and frozen:

@@ -126,6 +126,21 @@ def test_the_streaming_estimator_steps_once_per_frame_and_matches_the_stream(bf1
     assert 0 < flops["estimate"] < flops["window_forward"] / 2  # one step, not a window
 
 
+def test_frames_pushed_without_estimates_are_stepped_in_bounded_batches():
+    from inference.runtime import MAX_UNSTEPPED
+
+    model = _model("cgru-resnet2d-stream", history=2, seed=6)
+    est = StreamingEstimator(model, history=2, representation="depth", bf16=False)
+    raws = _raw(MAX_UNSTEPPED + 5, seed=6)
+    for i, raw in enumerate(raws):
+        est.push(raw, i)
+        assert len(est._unstepped) < MAX_UNSTEPPED
+    frames = torch.from_numpy(np.stack([_dataset_frame(r, "depth") for r in raws]))
+    with torch.no_grad():
+        stream, _ = model.forward_sequence(frames[None])
+    assert est.estimate() == pytest.approx(float(stream[0, -1]), rel=1e-4, abs=1e-6)
+
+
 def test_the_estimator_state_resets_after_a_gap_longer_than_max_gap_and_on_reset():
     model = _model("cgru-resnet2d-stream", history=2, seed=5)
     est = StreamingEstimator(model, history=2, representation="depth", bf16=False, max_gap=3)
