@@ -469,11 +469,10 @@ def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -
 
     if not est.ready():
         raise RuntimeError("flops_per_estimate: push a full window first")
+    if est.mode == "state":
+        return _stream_flops(est, raw)
     with torch.inference_mode():
         est._encode_pending()  # the window's frames encoded: what follows is one estimate's own
-        if est.mode == "state":  # one estimate of a stream is one new frame's step and trunk
-            est.estimate()
-            est._unstepped.append(est._frames.newest())
         frozen, est.freeze = est.freeze, False  # the counter sees no op inside a frozen graph
         try:
             with FlopCounterMode(display=False) as fc:
@@ -492,5 +491,29 @@ def flops_per_estimate(est: StreamingEstimator, raw: np.ndarray | None = None) -
         x = est._frames.newest() if est.single else est._frames.window()
         with FlopCounterMode(display=False) as fc:
             est.model(x[None].float())
+        window = float(fc.get_total_flops())
+    return {"estimate": estimate, "push": push, "window_forward": window}
+
+
+def _stream_flops(est: StreamingEstimator, raw: np.ndarray | None) -> dict:
+    """flops_per_estimate for mode "state": a pushed frame costs its input convolutions and its
+    recurrent step (each frame is stepped, estimated or not), an estimate the trunk on the
+    state. The newest frame is stepped once more to count it: the state moves on by one frame."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.inference_mode():
+        est.estimate()  # everything pushed is stepped
+        frame = est.preprocess(raw) if raw is not None else est._frames.newest()
+        est._unstepped.append(frame)
+        with FlopCounterMode(display=False) as fc:
+            est._advance()
+        push = float(fc.get_total_flops())
+        if raw is not None and est.base == "volume" and est.device.type == "cpu":
+            push += 2.0 * np.asarray(raw).size * est.depth  # the depth operator, in numpy
+        with FlopCounterMode(display=False) as fc:
+            est.net.trunk(est._state)
+        estimate = float(fc.get_total_flops())
+        with FlopCounterMode(display=False) as fc:
+            est.model(est._frames.window()[None].float())
         window = float(fc.get_total_flops())
     return {"estimate": estimate, "push": push, "window_forward": window}

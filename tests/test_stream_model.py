@@ -123,7 +123,10 @@ def test_the_streaming_estimator_steps_once_per_frame_and_matches_the_stream(bf1
     for i, force in got:
         assert abs(force - float(stream[0, i])) <= atol * max(scale, 1e-3), (i, force)
     flops = flops_per_estimate(est)
-    assert 0 < flops["estimate"] < flops["window_forward"] / 2  # one step, not a window
+    # a frame's step: one of the window's state steps (it has history - 1: its first step is
+    # from zero) and one input convolution; the trunk on the state far less
+    assert flops["window_forward"] / 3 < flops["push"] < flops["window_forward"] / 2
+    assert 0 < flops["estimate"] < flops["push"] / 10
 
 
 def test_frames_pushed_without_estimates_are_stepped_in_bounded_batches():
