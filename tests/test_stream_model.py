@@ -102,13 +102,16 @@ def test_predict_stream_scores_the_frames_a_windowed_model_of_the_same_p_is_scor
     assert np.allclose(full, direct[0].numpy(), atol=1e-6)  # chunked as one
 
 
-@pytest.mark.parametrize("bf16, atol", [(False, 2e-5), (True, 2e-2)])
-def test_the_streaming_estimator_steps_once_per_frame_and_matches_the_stream(bf16, atol):
-    model = _model("cgru-resnet3d-stream", history=3, seed=4)
-    est = StreamingEstimator(model, history=3, bf16=bf16)
+# bf16 on the 2D model: a CPU without AMX emulates bf16, minutes for the 3D one
+@pytest.mark.parametrize("name, bf16, atol", [("cgru-resnet3d-stream", False, 2e-5),
+                                              ("cgru-resnet2d-stream", True, 2e-2)])  # fmt: skip
+def test_the_streaming_estimator_steps_once_per_frame_and_matches_the_stream(name, bf16, atol):
+    model = _model(name, history=3, seed=4)
+    rep = models.info(name).input_kind
+    est = StreamingEstimator(model, history=3, bf16=bf16, representation=rep)
     assert est.mode == "state"
     raws = _raw(8, seed=4)
-    frames = torch.from_numpy(np.stack([_dataset_frame(r, "volume") for r in raws]))
+    frames = torch.from_numpy(np.stack([_dataset_frame(r, rep) for r in raws]))
     with torch.no_grad():
         stream, _ = model.forward_sequence(frames[None])
     got = []
@@ -124,9 +127,10 @@ def test_the_streaming_estimator_steps_once_per_frame_and_matches_the_stream(bf1
         assert abs(force - float(stream[0, i])) <= atol * max(scale, 1e-3), (i, force)
     flops = flops_per_estimate(est)
     # a frame's step: one of the window's state steps (it has history - 1: its first step is
-    # from zero) and one input convolution; the trunk on the state far less
+    # from zero) and one input convolution
     assert flops["window_forward"] / 3 < flops["push"] < flops["window_forward"] / 2
-    assert 0 < flops["estimate"] < flops["push"] / 10
+    if name == "cgru-resnet3d-stream":  # at 32^3 the trunk on the state is far less
+        assert 0 < flops["estimate"] < flops["push"] / 10
 
 
 def test_frames_pushed_without_estimates_are_stepped_in_bounded_batches():
