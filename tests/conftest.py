@@ -9,11 +9,18 @@ on it once; the learning test checks what it learned, the estimate-session tests
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 from pathlib import Path
 
 import pytest
+
+# A shell starts a background job with SIGINT ignored, and every process it starts inherits
+# that: a `rig` child would then ignore the Ctrl-C the interrupt tests send it. The suite
+# handles SIGINT itself, so its children start with the default disposition however it runs.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture

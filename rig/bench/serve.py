@@ -5,9 +5,9 @@ indentation rendered by the OCT mock, rendered before the clock starts) through
 rig.bus Publisher -> rig.serve.EstimateService -> Subscriber, all on loopback in this process.
 Latency is from the volume's publish (`t_pub_ns`) to the estimate's receipt here. In the same
 run: the naive reference (eager fp32 forward of the whole window per volume, no reuse) through
-the same path, the FLOPs of one estimate (torch's FlopCounterMode), this CPU's bf16 matmul peak
-(a large bf16 matmul, measured now) and the fraction of it the estimator reaches; and the trip
-latency of an estimate-based stop (estimate publish -> `#24` received by the hexapod mock).
+the same path, the FLOPs of one estimate (torch's FlopCounterMode), this CPU's matmul peak
+(a large matmul in the estimator's precision, measured now) and the fraction of it the
+estimator reaches; and the trip latency of an estimate-based stop (estimate publish -> `#24` received by the hexapod mock).
 
 Models are random-init unless --checkpoint is given (weights do not change the speed).
 """
@@ -83,7 +83,7 @@ def peak_precision() -> str:
     return "bf16" if amx_available() else "fp32"
 
 
-def bf16_peak_flops(seconds: float = 1.5, n: int = 2048, precision: str | None = None) -> float:
+def matmul_peak_flops(seconds: float = 1.5, n: int = 2048, precision: str | None = None) -> float:
     """This CPU's matrix-multiply throughput (FLOP/s) on all its cores in `precision` (default
     `peak_precision()`): best of repeated n^3 products."""
     import torch
@@ -333,7 +333,7 @@ def _one_model(args, name: str | None, volumes, source: str) -> list[str]:
         est.estimate()
     warm_s = time.perf_counter() - t_warm
     flops = flops_per_estimate(est, volumes[0])
-    peak = bf16_peak_flops()
+    peak = matmul_peak_flops()
     fast = replay(est, volumes, args.duration, args.rate, args.hwm)
     est.reset()
     ref = replay(naive, volumes, args.naive_duration, args.rate, args.hwm)

@@ -11,8 +11,8 @@ stale limits, and the volume and wrench time RMS against the truth. The benchmar
 subscriber on the estimator's endpoint gives each estimate's compute time.
 
 In one run: a session without the estimator, one with it, `rig serve` alone (the same child,
-volumes published here at the OCT rate) and this CPU's bf16 matmul peak with the estimator's
-FLOPs. `--sessions N` adds a soak: N back-to-back sessions with the estimator, each of
+volumes published here at the OCT rate) and this CPU's matmul peak (bf16 with AMX, else
+fp32) with the estimator's FLOPs. `--sessions N` adds a soak: N back-to-back sessions with the estimator, each of
 `--soak-duration` s, counting every status other than `complete` (a false trip on the mock).
 Without --estimate, a random-init checkpoint of `--model` is written (weights do not change the
 speed).
@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keep the sessions' files here (default: a temporary folder, removed at the end)",
     )
     parser.add_argument("--no-baseline", action="store_true", help="skip the session without")
-    parser.add_argument("--no-peak", action="store_true", help="skip the bf16 peak and FLOPs")
+    parser.add_argument("--no-peak", action="store_true", help="skip the matmul peak and FLOPs")
     parser.add_argument(
         "--no-compare",
         action="store_true",
@@ -259,7 +259,7 @@ def peak_and_flops(estimate: Path) -> dict:
     import torch
 
     from inference.runtime import StreamingEstimator, flops_per_estimate
-    from rig.bench.serve import bf16_peak_flops, peak_precision, sine_session
+    from rig.bench.serve import matmul_peak_flops, peak_precision, sine_session
 
     est = StreamingEstimator.from_checkpoint(estimate, "cpu")
     vols = sine_session(n=est.history)
@@ -268,7 +268,7 @@ def peak_and_flops(estimate: Path) -> dict:
     f = flops_per_estimate(est, vols[0])
     return {
         "flops": f["estimate"] + f["push"],
-        "peak": bf16_peak_flops(),
+        "peak": matmul_peak_flops(),
         "precision": peak_precision(),
         "describe": est.describe(),
         "torch": torch.__version__,
