@@ -28,7 +28,8 @@ from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, w
 def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
     s = run_session(
         mock_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
-        on_start=lambda sess, plan: later(1.0, mock_rig.hexapod.drop_clients),
+        # 2 s in: > 40 volumes (0.7 s) recorded before the loss, with margin for a slow machine
+        on_start=lambda sess, plan: later(2.0, mock_rig.hexapod.drop_clients),
     )  # fmt: skip
     r = s.results[0]
     assert r.status.startswith("aborted: hexapod connection lost"), r.status
