@@ -78,10 +78,14 @@ class Publisher:
     """A PUB socket that binds (or connects) to `endpoint`; thread-safe `publish`.
 
     `hwm` bounds the messages queued per subscriber; beyond it ZeroMQ drops, the publisher never
-    blocks. `tcp://127.0.0.1:0` binds an ephemeral port; `endpoint` then holds the real one.
+    blocks. The publisher's queue only fills once the subscriber's own (its RCVHWM, filled by
+    ZeroMQ's I/O thread whatever the subscriber's code does) and the TCP buffers are full, so it
+    is kept short (`[bus] hwm`, 32): every message in it is one the subscriber is already behind
+    on, and each volume is held in this process's memory (1000 of them were 880 MB per stuck
+    subscriber). `tcp://127.0.0.1:0` binds an ephemeral port; `endpoint` then holds the real one.
     """
 
-    def __init__(self, endpoint: str, hwm: int = 1000, bind: bool = True):
+    def __init__(self, endpoint: str, hwm: int = 32, bind: bool = True):
         _check_endpoint(endpoint)
         if not 1 <= int(hwm) <= 10_000_000:
             raise BusError(f"bus hwm = {hwm!r}: must be between 1 and 10000000")

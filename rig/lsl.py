@@ -32,6 +32,7 @@ import numpy as np
 EXTRA_HINT = "needs the 'lsl' extra: pip install 'octforce-rig[lsl]'"
 CLOCK_TOLERANCE_S = 1e-3
 VOLUME_HWM = 16  # volumes queued for the bridge (~0.25 s at 60 Hz); older ones count as gaps
+STREAM_HWM = 10_000  # wrench, pose, event and estimate messages queued (20 s of 500 Hz wrench)
 POLL_MS = 100
 _START = re.compile(r"experiment (\d+)(?: -> (.+))?")
 
@@ -216,7 +217,7 @@ class Bridge:
             "wrench": float(cfg["ftsensor"]["rate_hz"]),
             "volume": float(cfg["oct"]["rate_hz"]),
         }
-        self.hwm = int(cfg["bus"]["hwm"])
+        self.hwm = STREAM_HWM
         self.clock_offset_s = check_clock(self.pylsl)
         self.outlets: dict[str, Any] = {}
         self.forwarded = {k: 0 for k in self.specs}

@@ -4,8 +4,11 @@ Each iteration drains every volume queued now and pushes them into the estimator
 preprocessing; the estimator keeps its p-window), then runs ONE estimate on the newest window (the
 expensive part) and publishes it. A service that falls behind therefore never builds a backlog: it
 estimates the newest window and counts the volumes it skipped. Nothing queues without bound: the
-volume subscriber's RCVHWM caps what waits in ZeroMQ (volumes beyond it are dropped by ZeroMQ
-and show up as sequence gaps), and a drain keeps only the newest `history` volumes.
+volume subscriber's RCVHWM and the publisher's high-water mark cap what waits in ZeroMQ (volumes
+beyond them are dropped by ZeroMQ and show up as sequence gaps), a drain keeps only the newest
+`history` volumes, and a drain whose newest volume is old goes on taking the volumes still in
+flight behind the RCVHWM (BACKLOG_AGE_NS), so a slow estimator's latency stays one estimate's
+time instead of growing to the publisher's whole queue.
 
 Estimator protocol (duck-typed; the real one is `inference.runtime.StreamingEstimator`):
 
@@ -50,6 +53,13 @@ from rig.bus import MAX_HEADER_BYTES, Publisher, Subscriber, estimate_header
 
 VOLUME_DTYPE = np.dtype("<u2")  # what drivers.oct delivers and rig.session publishes
 REJECT_LOG_INTERVAL_S = 1.0
+# A drain that empties the queue while its newest volume was published more than BACKLOG_AGE_NS
+# ago is behind: the volumes after it still wait in ZeroMQ (the publisher's queue, the TCP
+# buffers) and refill the RCVHWM-bounded queue within a fraction of a millisecond, so the drain
+# waits up to BACKLOG_POLL_MS for each. Without it a slow estimator drains a few volumes per
+# estimate and the backlog grows to the publisher's high-water mark (seconds of latency).
+BACKLOG_AGE_NS = 50_000_000  # three periods at 60 Hz
+BACKLOG_POLL_MS = 2
 
 
 class Estimator(Protocol):
@@ -88,7 +98,7 @@ class EstimateService:
         bus_out: str | Publisher,
         status_interval_s: float = 5.0,
         rcvhwm: int = 8,
-        hwm: int = 1000,
+        hwm: int = 32,
         log: Callable[[str], None] | None = None,
         volume_shape: tuple[int, ...] | None = None,
         volume_dtype: Any = None,
@@ -184,6 +194,12 @@ class EstimateService:
         r = self.rejects
         return "(" + ", ".join(f"{k} {v}" for k, v in sorted(r.items())) + ")" if r else ""
 
+    @staticmethod
+    def _behind(header: dict) -> bool:
+        """The newest volume drained was published long ago: more wait in ZeroMQ's queues."""
+        t_pub = header.get("t_pub_ns", header.get("t_ns"))
+        return isinstance(t_pub, int) and time.monotonic_ns() - t_pub > BACKLOG_AGE_NS
+
     def step(self, timeout_ms: int = 100) -> dict | None:
         """One iteration: wait for volumes, drain, push, estimate once; the estimate header or None."""
         first = self.sub.recv(timeout_ms)
@@ -200,6 +216,8 @@ class EstimateService:
                 batch.append(msg)
                 n += 1
             msg = self.sub.recv(0)
+            if msg is None and batch and self._behind(batch[-1].header):
+                msg = self.sub.recv(BACKLOG_POLL_MS)
         self._note_rejects()
         if not n:
             return None

@@ -382,9 +382,12 @@ class Bus(SectionBase):
         rule=address("tcp-bind", "ipc", "inproc"),
     )
     hwm: int = setting(
-        1000, "PUB high-water mark: messages queued per subscriber before drops", "messages",
+        32,
+        "PUB high-water mark: messages the publisher holds per subscriber whose own queue is "
+        "full (32 volumes are 28 MB of the session's memory)",
+        "messages",
         between(1, 1_000_000),
-    )  # fmt: skip
+    )
 
 
 @dataclass(frozen=True, eq=False)

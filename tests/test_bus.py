@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -119,6 +120,33 @@ def test_messages_dropped_at_the_high_water_mark_are_counted_as_gaps():
         assert received < n  # drops really happened
         assert sub.received["wrench"] == received
         assert received + sub.gaps["wrench"] == seq  # every message published is one or the other
+
+
+def test_a_stuck_subscriber_costs_the_session_a_bounded_number_of_volumes():
+    """With the default `[bus] hwm` the session's publisher holds at most that many volumes for
+    a subscriber that stopped reading (each is the session's memory: 1000 were 880 MB); what
+    the subscriber finds when it wakes is that, its own RCVHWM and the TCP buffers, no more."""
+    from rig.config import load
+
+    hwm = load().bus.hwm
+    pub = Publisher.from_config({"endpoint": "tcp://127.0.0.1:0", "hwm": hwm})
+    stuck = Subscriber(pub.endpoint, ["volume"], hwm=8)
+    try:
+        bus.connect(pub, stuck)
+        volume = np.zeros((32, 32, 430), np.uint16)
+        n = 400
+        for i in range(n):
+            pub.publish("volume", bus.volume_header(i, i), volume)
+        time.sleep(0.5)
+        held = 0
+        while stuck.recv(200) is not None:
+            held += 1
+    finally:
+        stuck.close()
+        pub.close()
+    tcp_buffered = 16  # loopback socket buffers (a few MB each way) hold ~10 volumes
+    assert 0 < held <= hwm + 8 + tcp_buffered, held
+    assert held + stuck.gaps.get("volume", 0) <= n
 
 
 def test_a_subscriber_that_never_reads_does_not_block_the_publisher():

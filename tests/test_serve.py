@@ -147,6 +147,36 @@ def test_slowed_service_estimates_the_newest_window_and_counts_skips_exactly(rig
     assert svc.max_batch > 1
 
 
+def test_a_service_slower_than_its_volumes_drains_the_backlog_in_flight_and_lags_one_estimate():
+    """Behind the service's RCVHWM (8) more volumes wait in ZeroMQ: the publisher's queue (1000
+    here, the old default) and the TCP buffers. A drain that stopped at the empty RCVHWM queue
+    took a few per estimate and the backlog grew to seconds (8 s measured at 3 estimates/s);
+    each drain now takes what is in flight, so a volume waits about one estimate at most."""
+    vol_pub = Publisher("tcp://127.0.0.1:0", hwm=1000)
+    closers = [vol_pub.close]
+    try:
+        est = WindowMeanTestEstimator(history=4, delay_s=0.3)  # ~3 estimates/s, 60 volumes/s
+        svc, est_sub = start_service(vol_pub, closers, est)
+        n = 360
+        feeder = feed(vol_pub, n, 60.0)
+        estimates = collect(
+            est_sub,
+            lambda: not feeder.is_alive() and svc.volumes + svc.sub.gaps.get("volume", 0) >= n,
+        )
+        feeder.join()
+        while (msg := est_sub.recv(1000)) is not None:  # the estimate under way at the end
+            estimates.append(msg.header)
+    finally:
+        for close in reversed(closers):
+            close()
+    assert len(estimates) >= 10
+    ages = [e["latency_ns"] / 1e9 for e in estimates[2:]]  # after the window first filled
+    # one estimate (0.3 s) plus the volume's wait for the drain: well under 3 estimates' time
+    assert max(ages) < 3 * est.delay_s, ages
+    assert estimates[-1]["frame_index"] == n - 1  # and it caught up with the newest volume
+    assert svc.warmup + svc.seq + svc.skipped + svc.sub.gaps.get("volume", 0) == n
+
+
 def test_service_queue_stays_bounded_when_far_behind():
     ep = f"inproc://serve-bounded-{next(_inproc)}"
     vol_pub = Publisher(ep, hwm=4)
