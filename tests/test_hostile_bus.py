@@ -177,8 +177,10 @@ def test_the_decoder_reads_good_messages_without_copying_the_payload():
 
 @pytest.fixture
 def pair():
-    """A publisher and a volume subscriber pinned to the rig's volume, on loopback TCP."""
-    pub = Publisher("tcp://127.0.0.1:0")
+    """A publisher and a volume subscriber pinned to the rig's volume, on loopback TCP; the
+    publisher's queue is deep enough for the tests' bursts (a session publishes at 60 Hz, these
+    ~60 volumes at once), so what they count is the subscriber's checks, not high-water drops."""
+    pub = Publisher("tcp://127.0.0.1:0", hwm=1000)
     sub = Subscriber(pub.endpoint, ["volume"], expect={"volume": (RIG, "<u2")},
                      max_msg_bytes=VOL_BYTES + 65536)  # fmt: skip
     bus.connect(pub, sub)

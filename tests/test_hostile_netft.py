@@ -34,7 +34,7 @@ from tests._ftsensor_helpers import (
     netft_rig,  # noqa: F401  (the `rig` fixture)
     sensor_for,
 )
-from tests._session_helpers import FAST, merged, run_session
+from tests._session_helpers import FAST, ChildMockRig, merged, run_session
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -348,9 +348,12 @@ def test_random_records_from_the_box_never_wedge_the_tracker(records, base):
 # --- end to end: a spoofer during a mock session -------------------------------------------
 
 
-def test_spoofed_zero_force_records_at_500hz_cannot_blind_the_force_limit(mock_rig, tmp_path):
+def test_spoofed_zero_force_records_at_500hz_cannot_blind_the_force_limit(tmp_path):
     """The original defect: a replay of the rest reading, far ahead in rdt_sequence, from another
-    port at 500 Hz, replaced the real stream; the limit never tripped and #24 never went out."""
+    port at 500 Hz, replaced the real stream; the limit never tripped and #24 never went out.
+    The mock rig runs in its own process, as the devices do: in the session's interpreter its
+    threads starved the session's once in a full suite run, which stopped for a stale stream
+    before the spoofer started."""
     spoofers: list[Spoofer] = []
 
     def spoof(sess, plan) -> None:
@@ -365,16 +368,18 @@ def test_spoofed_zero_force_records_at_500hz_cannot_blind_the_force_limit(mock_r
         )  # fmt: skip
         spoofers.append(sp)
 
+    rig = ChildMockRig(tmp_path)
     try:
         s = run_session(
-            mock_rig, tmp_path / "spoof", duration_s=8.0, on_start=spoof,
+            rig, tmp_path / "spoof", duration_s=8.0, on_start=spoof,
             overrides=merged(FAST, {"safety": {"force_limit_n": 0.25}}),
         )  # fmt: skip
     finally:
         for sp in spoofers:
             sp.close()
+        rig.close()
     r = s.results[0]
-    assert spoofers and spoofers[0].sent > 100
+    assert spoofers and spoofers[0].sent > 100, r.status
     assert r.status == "stopped: force limit", r.status
     c = s.sensor.counters
     assert c["foreign"] > 100 and c["duplicates"] == 0
@@ -383,8 +388,7 @@ def test_spoofed_zero_force_records_at_500hz_cannot_blind_the_force_limit(mock_r
         tip = np.linalg.norm(e["force/tip"], axis=1)
         i = np.flatnonzero(e["force/ft_sequence"] == seq)[0]
         assert tip[i] > 0.25
-    mock_rig.truth.flush()
-    truth = open_truth(mock_rig.truth_path)
+    truth = open_truth(rig.truth_path)
     cmds, t_cmd = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
     k = np.flatnonzero(truth["netft/ft_sequence"] == seq)[0]
     assert np.any((cmds == "#24") & (t_cmd >= truth["netft/t_send_ns"][k]))

@@ -85,11 +85,13 @@ def _desc(inlet) -> ET.Element:
 
 
 def test_lsl_local_clock_is_the_stacks_monotonic_clock():
+    # between two readings of CLOCK_MONOTONIC, however long a busy machine takes between them
+    # (12 ms seen in a full suite run): any other clock is seconds or hours off
     for _ in range(20):
         a = time.monotonic_ns()
         t = pylsl.local_clock()
         b = time.monotonic_ns()
-        assert abs(t - (a + b) / 2e9) < 1e-3, (t, a / 1e9)
+        assert a / 1e9 - 1e-4 <= t <= b / 1e9 + 1e-4, (a / 1e9, t, b / 1e9)
 
 
 @pytest.fixture
