@@ -257,10 +257,13 @@ def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path)
     assert "ready" not in p.stderr
 
 
-def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(mock_rig, tmp_path):
+def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(tmp_path):
+    """Against the mock rig in its own process: in the session's interpreter its hexapod answered
+    POS? so late under a full suite's load once that only 5 poses were published in 2 s."""
     from rig import bus
 
     got: list = []
+    mock_rig = ChildMockRig(tmp_path)
     with bus.Publisher("tcp://127.0.0.1:0") as pub, bus.Subscriber(pub.endpoint, hwm=100000) as sub:
         bus.connect(pub, sub)
         stop = threading.Event()
@@ -280,6 +283,7 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(mock
         finally:
             stop.set()
             reader.join()
+            mock_rig.close()
         gaps = dict(sub.gaps)
     by = {t: [(h, shape) for tt, h, shape in got if tt == t] for t in bus.TOPICS}
     assert len(by["volume"]) > 120 and by["volume"][0][1] == (32, 32, 430)
