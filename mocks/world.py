@@ -64,6 +64,8 @@ G = 9.80665  # m/s^2
 # out of contact, a tip this far (mm, laterally) from where it last touched meets fresh material:
 # the stress history (Maxwell branches) of the old spot is not the new one's
 FRESH_SPOT_MM = 0.5
+# how often the world's thread integrates up to the present (each step is still on the grid)
+RUN_PERIOD_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,46 @@ def rotation(u: float, v: float, w: float) -> np.ndarray:
     )
 
 
+def _rotation_rows(u: float, v: float, w: float) -> tuple:
+    """rotation(u, v, w) as nested tuples, for the world's float arithmetic."""
+    a, b, c = math.radians(u), math.radians(v), math.radians(w)
+    ca, sa, cb, sb, cc, sc = (
+        math.cos(a),
+        math.sin(a),
+        math.cos(b),
+        math.sin(b),
+        math.cos(c),
+        math.sin(c),
+    )
+    return (
+        (cb * cc, -cb * sc, sb),
+        (ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb),
+        (sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb),
+    )
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _mv(m, v) -> tuple:
+    """m @ v (3x3 rows, 3-vector)."""
+    return (_dot(m[0], v), _dot(m[1], v), _dot(m[2], v))
+
+
+def _mtv(m, v) -> tuple:
+    """m.T @ v."""
+    return (
+        m[0][0] * v[0] + m[1][0] * v[1] + m[2][0] * v[2],
+        m[0][1] * v[0] + m[1][1] * v[1] + m[2][1] * v[2],
+        m[0][2] * v[0] + m[1][2] * v[1] + m[2][2] * v[2],
+    )
+
+
+def _cross3(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
 @dataclass(frozen=True)
 class Tool:
     sensor_offset_mm: np.ndarray  # platform coordinates
@@ -166,11 +208,13 @@ class Tool:
         if r_ws is None:
             r_ws = self.sensor_rotation(pose)
         f_tip = r_ws.T @ tip_force_world
-        f_grav = r_ws.T @ np.array([0.0, 0.0, -self.mass_kg * G])
-        torque = np.cross(self.tip_sensor_mm * 1e-3, f_tip) + np.cross(
-            self.com_sensor_mm * 1e-3, f_grav
+        f_grav = r_ws[2] * (-self.mass_kg * G)  # r_ws.T @ (0, 0, -m g)
+        out = np.empty(6)
+        out[:3] = f_tip + f_grav
+        out[3:] = np.add(
+            _cross3(self.tip_sensor_mm * 1e-3, f_tip), _cross3(self.com_sensor_mm * 1e-3, f_grav)
         )
-        return np.concatenate([f_tip + f_grav, torque])
+        return out
 
 
 def _section(config: Any, name: str) -> Mapping[str, Any]:
@@ -227,6 +271,19 @@ class World:
         ex = rotation(tilt[0], tilt[1], 0.0) @ np.array([1.0, 0.0, 0.0])
         self.plane_x = ex
         self.plane_y = np.cross(self.normal, ex)
+        vec = lambda a: tuple(float(x) for x in np.asarray(a, float).reshape(-1))  # noqa: E731
+        rows = lambda r: tuple(vec(x) for x in np.asarray(r, float))  # noqa: E731
+        self._geometry = {  # fixed for the world's life, as floats for _step
+            "tip_platform": vec(self.tool.tip_platform_mm),
+            "r_ps": rows(self.tool.r_ps),
+            "r_pt": rows(self.tool.r_pt),
+            "tip_sensor_m": vec(self.tool.tip_sensor_mm * 1e-3),
+            "com_sensor_m": vec(self.tool.com_sensor_mm * 1e-3),
+            "normal": vec(self.normal),
+            "surface_point": vec(self.surface_point),
+            "plane_x": vec(self.plane_x),
+            "plane_y": vec(self.plane_y),
+        }
         self._lock = threading.RLock()
         self._t0 = t0_ns
         # state at the newest committed grid step
@@ -281,52 +338,66 @@ class World:
         return h
 
     def _step(self, t: int, state: tuple) -> tuple:
-        """One step from `state` (t, tip, h, d, q, p) to time t; pure apart from reading pose_at."""
+        """One step from `state` (t, tip, h, d, q, p) to time t; pure apart from reading pose_at.
+
+        In Python floats, not numpy: numpy's per-call overhead on 3-vectors made a step ~150 us,
+        and the world takes 1000 a second beside the mocks' servers in one interpreter."""
         t_prev, tip_prev, h_prev, d_prev, q_prev, p_prev = state
-        pose = np.asarray(self.pose_at(t), float)
-        r_p = rotation(pose[3], pose[4], pose[5])
-        tip = pose[:3] + r_p @ self.tool.tip_platform_mm
-        r_ws = r_p @ self.tool.r_ps
-        dt = (t - t_prev) * 1e-9 if t_prev is not None else 0.0
-        d = max(0.0, float((self.surface_point - tip) @ self.normal))
+        g = self._geometry
+        x, y, z, u, v_, w = np.asarray(self.pose_at(t), float).tolist()
+        r_p = _rotation_rows(u, v_, w)
+        ox, oy, oz = _mv(r_p, g["tip_platform"])
+        tip = (x + ox, y + oy, z + oz)
+        n = g["normal"]
+        sp = g["surface_point"]
+        rel = (tip[0] - sp[0], tip[1] - sp[1], tip[2] - sp[2])
+        d = max(0.0, -_dot(rel, n))
         h = self._spring(d)
         m = self.material
-        q = q_prev.copy()
+        q = q_prev.tolist()
         spot = self._spot
-        if d == 0.0 and spot is not None and float(np.hypot(*(tip[:2] - spot))) > FRESH_SPOT_MM:
-            q[:] = 0.0  # out of contact and moved on: the next touch is fresh material
-            p_prev = 0.0
+        if d == 0.0 and spot is not None:
+            if math.hypot(tip[0] - float(spot[0]), tip[1] - float(spot[1])) > FRESH_SPOT_MM:
+                q = [0.0] * len(q)  # out of contact and moved on: the next touch is fresh
+                p_prev = 0.0
         p = 0.0
-        if dt > 0:
+        vel = (0.0, 0.0, 0.0)  # the first step: the material starts relaxed at its depth
+        if t_prev is not None and t > t_prev:
+            dt = (t - t_prev) * 1e-9
             dh = h - h_prev
             for i, (gi, tau) in enumerate(zip(m.g, m.tau_s, strict=True)):
                 e = math.exp(-dt / tau)
                 q[i] = q[i] * e + gi * dh * (tau / dt) * (1.0 - e)
             d_rate = (d - d_prev) / dt
-            v = (tip - tip_prev) / dt
+            vel = tuple((a - b) / dt for a, b in zip(tip, tip_prev.tolist(), strict=True))
             if d > 0:
                 drive = m.k * m.lam_s_per_mm * h * d_rate
                 e = math.exp(-dt / m.rate_tau_s) if m.rate_tau_s > 0 else 0.0
                 p = p_prev * e + drive * (1.0 - e)
-        else:  # the first step: the material starts relaxed at whatever depth it is
-            v = np.zeros(3)
         fn = 0.0
         if d > 0:
-            fn = max(0.0, m.k * (m.g_inf * h + float(q.sum())) + p)
-        force = fn * self.normal
+            fn = max(0.0, m.k * (m.g_inf * h + sum(q)) + p)
+        force = (fn * n[0], fn * n[1], fn * n[2])
         if fn > 0:
-            vt = v - (v @ self.normal) * self.normal
-            force = force - m.mu * fn * vt / math.sqrt(float(vt @ vt) + 0.05**2)
-        wrench = self.tool.wrench(pose, force, r_ws)
-        f_tipframe = self.tool.r_pt.T @ (r_p.T @ force)
-        rel = tip - self.surface_point
-        row = np.empty(12)
-        row[0] = d
-        row[1:4] = f_tipframe
-        row[4:10] = wrench
-        row[10] = rel @ self.plane_x - self.roi_offset_mm[0]
-        row[11] = rel @ self.plane_y - self.roi_offset_mm[1]
-        return (t, tip, h, d, q, p), row
+            vn = _dot(vel, n)
+            vt = (vel[0] - vn * n[0], vel[1] - vn * n[1], vel[2] - vn * n[2])
+            c = m.mu * fn / math.sqrt(_dot(vt, vt) + 0.05**2)
+            force = (force[0] - c * vt[0], force[1] - c * vt[1], force[2] - c * vt[2])
+        # sensor frame: r_ws = r_p @ r_ps, so r_ws.T @ f = r_ps.T @ (r_p.T @ f)
+        f_tip = _mtv(g["r_ps"], _mtv(r_p, force))
+        mg = -self.tool.mass_kg * G
+        f_grav = _mtv(g["r_ps"], (r_p[2][0] * mg, r_p[2][1] * mg, r_p[2][2] * mg))
+        t1 = _cross3(g["tip_sensor_m"], f_tip)
+        t2 = _cross3(g["com_sensor_m"], f_grav)
+        f_tipframe = _mtv(g["r_pt"], _mtv(r_p, force))
+        roi = self.roi_offset_mm
+        row = np.array(
+            [d, *f_tipframe,
+             f_tip[0] + f_grav[0], f_tip[1] + f_grav[1], f_tip[2] + f_grav[2],
+             t1[0] + t2[0], t1[1] + t2[1], t1[2] + t2[2],
+             _dot(rel, g["plane_x"]) - float(roi[0]), _dot(rel, g["plane_y"]) - float(roi[1])]
+        )  # fmt: skip
+        return (t, np.array(tip), h, d, np.array(q), p), row
 
     def _commit(self, t: int, row: np.ndarray) -> None:
         if self._n == len(self._hist_t):
@@ -453,10 +524,11 @@ class World:
         return self
 
     def _run(self) -> None:
-        period = self.dt_ns * 1e-9
+        # every query integrates up to the present itself (the Net F/T mock's at its rate): this
+        # thread only keeps the truth current when nothing asks, so it need not wake per step
         while not self._stop.is_set():
             self.advance_to(time.monotonic_ns())
-            time.sleep(period)
+            time.sleep(RUN_PERIOD_S)
 
     def close(self) -> None:
         self._stop.set()

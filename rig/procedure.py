@@ -192,11 +192,18 @@ class Procedure:
         """Reference (unless a calibration just did), servo, full speed; the expected contact
         point and the surface's normal."""
         hx, cfg = self.hexapod, self.cfg
-        hx.servo(True)
-        if reference:
-            self.say("hexapod: referencing")
-            hx.reference(cfg["hexapod"]["reference_timeout_s"])
-        hx.set_velocity(cfg["hexapod"]["max_velocity"])
+        self.check_latch("prepare")
+        try:
+            hx.servo(True)
+            if reference:
+                self.say("hexapod: referencing")
+                hx.reference(cfg["hexapod"]["reference_timeout_s"])
+            hx.set_velocity(cfg["hexapod"]["max_velocity"])
+        except Exception:
+            # a stop meanwhile halts the referencing (#24), which then reports unreferenced
+            # axes: the stop is the cause, and it ends the first experiment as any stop does
+            self.check_latch("prepare")
+            raise
         s = cfg["session"]
         start = np.zeros(6)
         start[2] = s["surface_z_mm"]

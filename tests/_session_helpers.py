@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,11 @@ from rig.session import Session, SessionOptions, make_plans
 FAST = {"session": {"approach_height_mm": 0.3, "approach_speed": 1.0}}
 # for tests of something else than the force limit: a limit the phantom never reaches
 NO_LIMIT = {"safety": {"force_limit_n": 8.0}}
+# for tests of something else than the stale-stream stops (test_safety.py and
+# test_session_faults.py test those at the defaults): a shared 2-core machine in a slow spell
+# can leave the mock's process seconds behind, and a stale stop would hide what is tested
+PATIENT = {"safety": {"wrench_stale_periods": 500, "volume_stale_periods": 60}}
+PATIENT_WRENCH = {"safety": {"wrench_stale_periods": 500}}
 
 
 def believed_truth(cfg=None) -> dict:
@@ -80,6 +86,29 @@ def later(delay_s: float, fn) -> threading.Timer:
     t.daemon = True
     t.start()
     return t
+
+
+def when(condition, fn, timeout_s: float = 30.0, poll_s: float = 0.01) -> threading.Thread:
+    """Call fn once condition() holds (polled): a fault injected after so many records, not after
+    so many seconds, which a slow machine fills with fewer."""
+
+    def watch() -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if condition():
+                fn()
+                return
+            time.sleep(poll_s)
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    return t
+
+
+def written(session, stream: str = "volume") -> int:
+    """Records of a stream the open experiment's recorder has written so far (0 between)."""
+    rec = session.fanout.recorder if session.fanout is not None else None
+    return 0 if rec is None else rec.counters[stream]["written"]
 
 
 def write_config(path: Path, endpoints: dict, *extra: dict) -> Path:

@@ -32,13 +32,10 @@ from rig import safety
 from rig.bluesky import LatchTripped, MoveStopped, RigDevices
 from rig.bluesky.plans import ExperimentNotComplete, record_experiment
 from rig.devices import SessionError
-from tests._session_helpers import FAST, ChildMockRig, interp_rows, merged
+from tests._session_helpers import FAST, PATIENT, ChildMockRig, interp_rows, merged
 
 # experiments shallow enough (1-1.2 mm past contact) that the default 1.5 N limit is not reached
 SHALLOW = {"session": {"depth_min_mm": 1.0, "depth_max_mm": 1.2}}
-# a loaded shared machine can starve the mock's process for a few hundred ms: the stale-stream
-# stops (tested in test_safety.py and test_session_faults.py) wait 1 s here, not 100 / 200 ms
-PATIENT = {"safety": {"wrench_stale_periods": 500, "volume_stale_periods": 60}}
 
 
 class Docs:

@@ -15,7 +15,7 @@ from recorder import open_experiment
 from recorder.transform import ForceChain, GravityCompensation, ToolTransform
 from rig import safety
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Watchdog
-from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session
+from tests._session_helpers import FAST, NO_LIMIT, PATIENT, later, merged, run_session
 
 
 def _sample(seq: int, fz: float) -> SimpleNamespace:
@@ -295,7 +295,7 @@ def test_stale_estimate_stream_trips_through_the_watchdog():
 def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock_rig, tmp_path):
     s = run_session(
         mock_rig, tmp_path / "f", duration_s=8.0,
-        overrides=merged(FAST, {"safety": {"force_limit_n": 0.25}}),
+        overrides=merged(FAST, PATIENT, {"safety": {"force_limit_n": 0.25}}),
     )  # fmt: skip
     r = s.results[0]
     assert r.status == "stopped: force limit" and s.latch.is_set()
@@ -355,7 +355,9 @@ def test_a_stop_event_on_the_bus_is_an_operator_stop(mock_rig, tmp_path):
     with bus.Publisher("tcp://127.0.0.1:0") as panel:
         s = run_session(
             mock_rig, tmp_path / "o", duration_s=6.0,
-            overrides=merged(FAST, NO_LIMIT, {"bus": {"estimate_endpoint": panel.endpoint}}),
+            overrides=merged(
+                FAST, NO_LIMIT, PATIENT, {"bus": {"estimate_endpoint": panel.endpoint}}
+            ),
             on_start=lambda sess, plan: later(
                 1.0, lambda: panel.publish("event", bus.event_header("stop", "panel button"))
             ),

@@ -25,6 +25,7 @@ from rig.session import Session, SessionOptions, load_config, make_plans
 from tests._session_helpers import (
     FAST,
     NO_LIMIT,
+    PATIENT,
     ChildMockRig,
     interp_rows,
     merged,
@@ -39,7 +40,9 @@ def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("session")
     rig = ChildMockRig(tmp)
     try:
-        s = run_session(rig, tmp / "s", duration_s=10.0, seed=7, overrides=merged(FAST, NO_LIMIT))
+        s = run_session(
+            rig, tmp / "s", duration_s=10.0, seed=7, overrides=merged(FAST, NO_LIMIT, PATIENT)
+        )
         truth_path = rig.truth_path
         tool = rig.cfg["tool"]
     finally:
@@ -240,7 +243,7 @@ def test_the_display_gets_its_update_rate(monkeypatch):
 
 def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path):
     cfg = tmp_path / "fast.toml"
-    cfg.write_text(tomli_w.dumps(FAST))
+    cfg.write_text(tomli_w.dumps(merged(FAST, PATIENT)))
     out, truth = tmp_path / "runs", tmp_path / "runs" / "truth.h5"
     cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg),
            "--experiments", "1", "--duration", "2", "--out", str(out), "--truth", str(truth),
@@ -277,7 +280,7 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(tmp_
         reader = threading.Thread(target=read)
         reader.start()
         try:
-            cfg = mock_rig.config().replace(**merged(FAST, NO_LIMIT))
+            cfg = mock_rig.config().replace(**merged(FAST, NO_LIMIT, PATIENT))
             plans = make_plans(cfg, SessionOptions(trajectory="spline", duration_s=2.0, seed=2))
             Session(cfg, plans, tmp_path / "b", "b", quiet=True, publisher=pub).run()
         finally:

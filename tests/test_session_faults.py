@@ -22,36 +22,48 @@ from rig.cli import main as rig
 from rig.commands.session import run_session as run_session_cli
 from rig.session import SessionOptions
 from tests._recorder_helpers import small_filesystem
-from tests._session_helpers import FAST, NO_LIMIT, later, merged, run_session, write_config
+from tests._session_helpers import (
+    FAST,
+    NO_LIMIT,
+    PATIENT,
+    PATIENT_WRENCH,
+    merged,
+    run_session,
+    when,
+    write_config,
+    written,
+)
 
 
 def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
-        # 2 s in: > 40 volumes (0.7 s) recorded before the loss, with margin for a slow machine
-        on_start=lambda sess, plan: later(2.0, mock_rig.hexapod.drop_clients),
+        mock_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT, PATIENT),
+        on_start=lambda sess, plan: when(
+            lambda: written(sess) >= 60, mock_rig.hexapod.drop_clients
+        ),
     )  # fmt: skip
     r = s.results[0]
     assert r.status.startswith("aborted: hexapod connection lost"), r.status
     assert s.failure and "hexapod" in s.failure
     with open_experiment(r.path) as e:
         assert e.status == r.status
-        assert e.n_volumes > 40  # what was recorded before the loss is kept
+        assert e.n_volumes >= 60  # what was recorded before the loss is kept
         assert any(k == "stop" and "hexapod error" in d for _, k, d in e.events)
     assert not any(t.name == "executor" and t.is_alive() for t in threading.enumerate())
 
 
 def test_a_lost_oct_mid_experiment_halts_motion_and_aborts_naming_it(mock_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "o", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
-        on_start=lambda sess, plan: later(1.0, mock_rig.oct.close),
+        mock_rig, tmp_path / "o", duration_s=6.0,
+        overrides=merged(FAST, NO_LIMIT, PATIENT_WRENCH),  # the volume watchdog at its default
+        on_start=lambda sess, plan: when(lambda: written(sess) >= 60, mock_rig.oct.close),
     )  # fmt: skip
     r = s.results[0]
     assert r.status.startswith("aborted: OCT lost (no volume for"), r.status
     assert s.failure == r.status.removeprefix("aborted: ")
     assert r.trip.cause == "stale volume stream"
     with open_experiment(r.path) as e:
-        assert e.status == r.status and 40 < e.n_volumes < 100
+        assert e.status == r.status and 60 <= e.n_volumes < 100
         assert e.n_wrench > 5 * e.n_volumes  # the force stream went on being recorded
 
 
@@ -67,7 +79,7 @@ def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
 
 
 def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, PATIENT)
     out = tmp_path / "runs"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
@@ -266,3 +278,25 @@ def test_a_session_id_that_is_not_a_plain_name_is_refused_before_anything_connec
     time.sleep(0.2)
     assert mock_rig.hexapod.command_log == []
     assert not (tmp_path / "a").exists() and not (tmp_path / "elsewhere").exists()  # no folder
+
+
+@pytest.mark.mock_rig(overrides={"mock": {"reference_time_s": 1.5}})
+def test_a_stop_while_the_hexapod_references_stops_the_first_experiment_and_names_the_stop(
+    mock_rig, tmp_path
+):
+    """The #24 of a stop halts the referencing, which then ends with unreferenced axes: the
+    session reports the stop that caused it, not a referencing error."""
+    hexapod = mock_rig.hexapod
+    when(
+        lambda: any(text.startswith("FRF") for _, text in list(hexapod.command_log)),
+        lambda: mock_rig.netft.set_faults(stall_ms=400),
+    )
+    s = run_session(
+        mock_rig, tmp_path / "r", duration_s=2.0, experiments=2, overrides=merged(FAST, NO_LIMIT)
+    )
+    assert [r.status for r in s.results] == ["stopped: stale wrench stream", "not run"]
+    assert s.failure is None and s.results[0].path is None  # nothing was recorded
+    assert "no wrench for" in s.results[0].trip.detail
+    commands = [text for _, text in hexapod.command_log]
+    frf = commands.index(next(c for c in commands if c.startswith("FRF")))
+    assert "#24" in commands[frf:] and not any(c.startswith("MOV") for c in commands[frf:])
