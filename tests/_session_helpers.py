@@ -21,6 +21,12 @@ NO_LIMIT = {"safety": {"force_limit_n": 8.0}}
 # can leave the mock's process seconds behind, and a stale stop would hide what is tested
 PATIENT = {"safety": {"wrench_stale_periods": 500, "volume_stale_periods": 60}}
 PATIENT_WRENCH = {"safety": {"wrench_stale_periods": 500}}
+# a quarter of the default depth (32 x 32 x 108, 221 kB volumes): for session tests of something
+# else than the volume's size, so that the mock's renderer and the session's OCT path (a third
+# of the mock's CPU and a fifth of the session's at 60 Hz) leave a slow shared 2-core machine the
+# headroom it needs; the full size runs in the demo, `rig bench session`, the estimator's session
+# tests and the OCT stream tests
+LIGHT_OCT = {"oct": {"shape": [32, 32, 108]}}
 
 
 def believed_truth(cfg=None) -> dict:
@@ -129,16 +135,17 @@ class ChildMockRig:
     stack. The synchronisation assertions therefore run against this one.
     """
 
-    def __init__(self, tmp_dir: Path, mock: dict | None = None):
-        """`mock`: `[mock]` overrides (default: the truth is what the stack believes)."""
+    def __init__(self, tmp_dir: Path, mock: dict | None = None, shared: dict | None = None):
+        """`mock`: `[mock]` overrides (default: the truth is what the stack believes); `shared`:
+        overrides of sections both the mock and the stack read (`[oct]`, `[ftsensor]`, `[tool]`)."""
         from rig.children import MockChild
         from rig.config import load
 
         self.truth_path = Path(tmp_dir) / "truth.h5"
-        self.cfg = load()
+        self.cfg = load(overrides=shared)
         values = BELIEVED["mock"] if mock is None else mock
         config = Path(tmp_dir) / "mock.toml"
-        config.write_text(tomli_w.dumps({"mock": values}))
+        config.write_text(tomli_w.dumps({**(shared or {}), "mock": values}))
         self._child = MockChild(config, self.truth_path)
         self.endpoints = self._child.start()
 

@@ -15,7 +15,7 @@ from recorder import open_experiment
 from recorder.transform import ForceChain, GravityCompensation, ToolTransform
 from rig import safety
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Watchdog
-from tests._session_helpers import FAST, NO_LIMIT, PATIENT, later, merged, run_session
+from tests._session_helpers import FAST, LIGHT_OCT, NO_LIMIT, PATIENT, later, merged, run_session
 
 
 def _sample(seq: int, fz: float) -> SimpleNamespace:
@@ -292,6 +292,7 @@ def test_stale_estimate_stream_trips_through_the_watchdog():
 # --- on the mock rig ------------------------------------------------------------------------
 
 
+@pytest.mark.mock_rig(overrides=LIGHT_OCT)
 def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock_rig, tmp_path):
     s = run_session(
         mock_rig, tmp_path / "f", duration_s=8.0,
@@ -322,6 +323,7 @@ def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock
     assert not any(c.startswith("MOV") for c in after)  # and nothing moved it again
 
 
+@pytest.mark.mock_rig(overrides=LIGHT_OCT)
 def test_stale_wrench_stream_on_the_mock_rig_trips_the_watchdog(mock_rig, tmp_path):
     s = run_session(
         mock_rig, tmp_path / "w", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
@@ -349,6 +351,7 @@ def test_wait_settled_returns_once_the_trip_is_stopped_and_recorded():
     assert not latch.wait_settled(0.0)
 
 
+@pytest.mark.mock_rig(overrides=LIGHT_OCT)
 def test_a_stop_event_on_the_bus_is_an_operator_stop(mock_rig, tmp_path):
     from rig import bus
 

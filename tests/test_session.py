@@ -24,6 +24,7 @@ from rig.devices import SessionError
 from rig.session import Session, SessionOptions, load_config, make_plans
 from tests._session_helpers import (
     FAST,
+    LIGHT_OCT,
     NO_LIMIT,
     PATIENT,
     ChildMockRig,
@@ -38,7 +39,7 @@ def recorded(tmp_path_factory):
     """A 10 s sine session on the default mock rig (clock offsets, 100 ppm drift, 1 ms jitter),
     the mock in its own process as real devices are."""
     tmp = tmp_path_factory.mktemp("session")
-    rig = ChildMockRig(tmp)
+    rig = ChildMockRig(tmp, shared=LIGHT_OCT)
     try:
         s = run_session(
             rig, tmp / "s", duration_s=10.0, seed=7, overrides=merged(FAST, NO_LIMIT, PATIENT)
@@ -243,7 +244,7 @@ def test_the_display_gets_its_update_rate(monkeypatch):
 
 def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path):
     cfg = tmp_path / "fast.toml"
-    cfg.write_text(tomli_w.dumps(merged(FAST, PATIENT)))
+    cfg.write_text(tomli_w.dumps(merged(FAST, PATIENT, LIGHT_OCT)))
     out, truth = tmp_path / "runs", tmp_path / "runs" / "truth.h5"
     cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg),
            "--experiments", "1", "--duration", "2", "--out", str(out), "--truth", str(truth),
@@ -266,7 +267,7 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(tmp_
     from rig import bus
 
     got: list = []
-    mock_rig = ChildMockRig(tmp_path)
+    mock_rig = ChildMockRig(tmp_path, shared=LIGHT_OCT)
     with bus.Publisher("tcp://127.0.0.1:0") as pub, bus.Subscriber(pub.endpoint, hwm=100000) as sub:
         bus.connect(pub, sub)
         stop = threading.Event()
@@ -289,7 +290,7 @@ def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(tmp_
             mock_rig.close()
         gaps = dict(sub.gaps)
     by = {t: [(h, shape) for tt, h, shape in got if tt == t] for t in bus.TOPICS}
-    assert len(by["volume"]) > 120 and by["volume"][0][1] == (32, 32, 430)
+    assert len(by["volume"]) > 120 and by["volume"][0][1] == tuple(LIGHT_OCT["oct"]["shape"])
     assert {"frame_index", "t_ns", "seq"} <= set(by["volume"][0][0])
     # the experiment under way rides on every volume from its approach on (a live estimator
     # resets when it changes); the volumes before it (the session's reference) carry none

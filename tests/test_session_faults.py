@@ -24,6 +24,7 @@ from rig.session import SessionOptions
 from tests._recorder_helpers import small_filesystem
 from tests._session_helpers import (
     FAST,
+    LIGHT_OCT,
     NO_LIMIT,
     PATIENT,
     PATIENT_WRENCH,
@@ -33,6 +34,9 @@ from tests._session_helpers import (
     write_config,
     written,
 )
+
+# the mock rig's and the sessions' OCT at LIGHT_OCT (see there) unless a test says otherwise
+pytestmark = pytest.mark.mock_rig(overrides=LIGHT_OCT)
 
 
 def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
@@ -69,7 +73,7 @@ def test_a_lost_oct_mid_experiment_halts_motion_and_aborts_naming_it(mock_rig, t
 
 def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
     cfg = write_config(
-        tmp_path / "rig.toml", mock_rig.endpoints, {"session": {"depth_max_mm": -1.0}}
+        tmp_path / "rig.toml", mock_rig.endpoints, LIGHT_OCT, {"session": {"depth_max_mm": -1.0}}
     )
     code = run_session_cli(SessionOptions(config_path=cfg, out=tmp_path / "out", quiet=True))
     assert code == 2
@@ -79,7 +83,7 @@ def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
 
 
 def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, PATIENT)
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, PATIENT, LIGHT_OCT)
     out = tmp_path / "runs"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
@@ -124,7 +128,7 @@ def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig,
 
 
 def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, LIGHT_OCT)
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "20",
            "--experiments", "2", "--out", str(out), "--session-id", "c", "--seed", "4"]  # fmt: skip
@@ -237,7 +241,7 @@ def test_a_disk_filling_up_mid_experiment_stops_motion_and_closes_the_file_sayin
 def test_an_experiment_that_cannot_fit_is_refused_naming_folder_free_and_needed_bytes(
     mock_rig, tmp_path
 ):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, LIGHT_OCT)
     disk = tmp_path / "disk"
     with small_filesystem(disk, 60) as mounted:
         # the issue's 60 MB disk and a 10 s experiment (about 0.6 GB); without a mount, an
@@ -265,7 +269,7 @@ def test_a_session_id_that_is_not_a_plain_name_is_refused_before_anything_connec
 ):
     if sid == "ABSOLUTE":
         sid = str(tmp_path / "elsewhere")
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT)
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, LIGHT_OCT)
     out = tmp_path / "a" / "b" / "runs"
     code = run_session_cli(SessionOptions(config_path=cfg, out=out, session_id=sid, quiet=True))
     assert code == 2
@@ -280,7 +284,7 @@ def test_a_session_id_that_is_not_a_plain_name_is_refused_before_anything_connec
     assert not (tmp_path / "a").exists() and not (tmp_path / "elsewhere").exists()  # no folder
 
 
-@pytest.mark.mock_rig(overrides={"mock": {"reference_time_s": 1.5}})
+@pytest.mark.mock_rig(overrides={**LIGHT_OCT, "mock": {"reference_time_s": 1.5}})
 def test_a_stop_while_the_hexapod_references_stops_the_first_experiment_and_names_the_stop(
     mock_rig, tmp_path
 ):
