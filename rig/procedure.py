@@ -148,6 +148,7 @@ class Procedure:
         self.estimator_info = estimator_info if estimator_info is not None else {}
         self.say = say or (lambda text: None)
         self.on_experiment_start = on_experiment_start
+        self.prepared = False  # prepare() has referenced and set up the hexapod
         self.has_sensor = devices.sensor is not None
         self.geometry = ToolGeometry(cfg["tool"])
         self.reference_tip: np.ndarray | None = None
@@ -204,6 +205,7 @@ class Procedure:
             # axes: the stop is the cause, and it ends the first experiment as any stop does
             self.check_latch("prepare")
             raise
+        self.prepared = True
         s = cfg["session"]
         start = np.zeros(6)
         start[2] = s["surface_z_mm"]
@@ -550,8 +552,9 @@ class Procedure:
 
     # ------------------------------------------------------------------ after an experiment
     def retract(self) -> None:
-        """Back out along the needle (only when the latch is clear)."""
-        if self.latch.is_set():
+        """Back out along the needle (only when the latch is clear, and only once prepare() has
+        referenced: a stop before that moved nothing, and an unreferenced hexapod refuses MOV)."""
+        if self.latch.is_set() or not self.prepared:
             return
         self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
         pos = np.asarray(tuple(self.hexapod.position()), float)

@@ -294,16 +294,14 @@ class Session:
                 proc.reconfigure(self.cfg, cal["attrs"])
             try:
                 proc.prepare(reference=not self.calibrate)  # a calibration has just referenced
-                prepared = True
             except Tripped:  # a stop while preparing: the first experiment is stopped by it
-                prepared = False
+                pass
             for i, plan in enumerate(self.plans):
                 self.say(f"experiment {plan.index}: {describe(plan)}")
                 progress = progress_factory(plan) if progress_factory else None
                 try:
-                    if not prepared:  # once the stop is cleared: the preparation again, whole
+                    if not proc.prepared:  # once the stop is cleared: the preparation again
                         proc.prepare(reference=True)
-                        prepared = True
                     result = proc.run_experiment(plan, progress)
                 except Tripped:
                     result = ExperimentResult(plan.index, None, proc.stopped_status(), plan=plan)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+import json
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -156,3 +160,109 @@ class ChildMockRig:
 
     def close(self) -> None:
         self._child.close()
+
+
+class _Remote:
+    """One device of a ControlledMockRig: its controls as methods."""
+
+    def __init__(self, rig: ControlledMockRig, device: str):
+        self._rig, self._device = rig, device
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda **args: self._rig.control(f"{self._device}.{name}", **args)
+
+
+class _RemoteHexapod(_Remote):
+    def pose_at(self, t_ns: int) -> np.ndarray:
+        return np.asarray(self._rig.control("hexapod.pose_at", t_ns=int(t_ns)), float)
+
+    @property
+    def command_log(self) -> list[tuple[int, str]]:
+        return [(int(t), str(c)) for t, c in self._rig.control("hexapod.command_log")]
+
+
+class ControlledMockRig:
+    """The mock rig in its own process (`rig mock --control-stdin`) with the faces of the
+    in-process MockRig that the session tests use: `config()`, `endpoints`, `truth_path`,
+    `hexapod.pose_at / .command_log / .drop_clients()`, `netft.set_faults()`, `oct.close()`,
+    `truth.flush()`.
+
+    In the session's interpreter the mock's 500 Hz and 60 Hz threads take the GIL from the
+    session's receive threads (together more than one core in a slow spell of a shared machine);
+    in a process of its own the mock competes for a core, as real devices do not at all."""
+
+    def __init__(self, tmp_dir: Path, overrides: dict | None = None, timeout_s: float = 60.0):
+        from rig.config import load
+
+        tmp_dir = Path(tmp_dir)
+        self.truth_path = tmp_dir / "truth.h5"
+        self.cfg = load(overrides=overrides)
+        config = tmp_dir / "mock-rig.toml"
+        config.write_text(tomli_w.dumps(dict(overrides or {})))
+        self._stderr = open(tmp_dir / "mock-rig.log", "w")  # noqa: SIM115 - closed in close()
+        cmd = [sys.executable, "-m", "rig.cli", "mock", "--host", "127.0.0.1",
+               "--hexapod-port", "0", "--no-serial", "--netft-udp-port", "0",
+               "--netft-tcp-port", "0", "--netft-http-port", "0", "--oct-port", "0",
+               "--control-stdin", "--config", str(config), "--truth", str(self.truth_path)]  # fmt: skip
+        self._proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
+            bufsize=1,
+        )  # fmt: skip
+        self._replies: dict[int, dict] = {}
+        self._cond = threading.Condition()
+        self._write = threading.Lock()
+        self._ids = itertools.count()
+        ready = self._proc.stdout.readline()  # the ready line comes first, alone
+        if not ready.startswith("{"):
+            self.close()
+            raise RuntimeError(f"rig mock did not start: {ready!r} {self.log()[-2000:]}")
+        self.endpoints = json.loads(ready)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.timeout_s = timeout_s
+        self.hexapod = _RemoteHexapod(self, "hexapod")
+        self.netft = _Remote(self, "netft")
+        self.oct = _Remote(self, "oct")
+        self.truth = _Remote(self, "truth")
+
+    def _read(self) -> None:
+        for line in self._proc.stdout:
+            try:
+                reply = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            with self._cond:
+                self._replies[reply.get("control")] = reply
+                self._cond.notify_all()
+
+    def control(self, name: str, **args):
+        ident = next(self._ids)
+        with self._write:
+            self._proc.stdin.write(json.dumps({"id": ident, "do": name, "args": args}) + "\n")
+            self._proc.stdin.flush()
+        with self._cond:
+            if not self._cond.wait_for(lambda: ident in self._replies, self.timeout_s):
+                raise RuntimeError(f"rig mock: no answer to {name} in {self.timeout_s} s")
+            reply = self._replies.pop(ident)
+        if not reply["ok"]:
+            raise RuntimeError(f"rig mock: {name}: {reply['error']}")
+        return reply["value"]
+
+    def config(self):
+        return self.cfg.replace(**config_overrides(self.endpoints))
+
+    def log(self) -> str:
+        self._stderr.flush()
+        return Path(self._stderr.name).read_text()
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.stdin.close()  # --control-stdin: the mock shuts down at EOF
+            try:
+                self._proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        self._stderr.close()

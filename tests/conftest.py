@@ -24,6 +24,21 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 
 
 @pytest.fixture
+def child_rig(request: pytest.FixtureRequest, tmp_path: Path):
+    """The mock rig in its own process, driven over `rig mock --control-stdin`
+    (tests._session_helpers.ControlledMockRig); the `mock_rig` marker's overrides apply."""
+    from tests._session_helpers import ControlledMockRig
+
+    marker = request.node.get_closest_marker("mock_rig")
+    overrides = dict(marker.kwargs.get("overrides") or {}) if marker else {}
+    rig = ControlledMockRig(tmp_path, overrides)
+    try:
+        yield rig
+    finally:
+        rig.close()
+
+
+@pytest.fixture
 def no_threads_left():
     """Fails a test whose grabber or mock threads outlive its fixtures (use with usefixtures)."""
     before = set(threading.enumerate())

@@ -310,9 +310,14 @@ def test_dejittered_times_track_the_send_times_under_1ms_jitter_and_1000ppm_drif
     rms = float(np.sqrt(np.mean(err**2)))
     raw_rms = float(np.sqrt(np.mean((raw - raw.mean()) ** 2)))
     assert len(tail) > 800
-    assert rms < 0.25 * 2_000_000  # well under one 2 ms period
-    assert rms < raw_rms
     st = s.clock_stats()
+    pct = (1, 50, 99)
+    why = (
+        f"error p1/p50/p99 {np.percentile(err, pct) / 1e6} ms, receive delay p1/p50/p99 "
+        f"{np.percentile(raw, pct) / 1e6} ms, fit {st}"
+    )
+    assert rms < 0.25 * 2_000_000, why  # well under one 2 ms period
+    assert rms < raw_rms
     # the device runs 1000 ppm fast; the fit's slope over a 2 s window is good to ~50 ppm
     assert st["rate_ns_per_count"] == pytest.approx(2e6 / (1 + 1000e-6), rel=2e-4)
 

@@ -311,7 +311,12 @@ def test_random_datagrams_from_random_ports_are_rejected_counted_and_bounded(
 @settings(max_examples=40, deadline=None)
 @given(
     records=st.lists(
-        st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1), st.binary(max_size=80)),
+        st.tuples(
+            st.integers(0, 2**32 - 1),
+            st.integers(0, 2**32 - 1),
+            # junk: a length that is no whole number of records (36 zero bytes are a record)
+            st.binary(max_size=80).filter(lambda b: len(b) % codec.RECORD_SIZE),
+        ),
         max_size=80,
     ),
     base=st.integers(0, 2**32 - 1),

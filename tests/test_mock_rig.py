@@ -218,3 +218,27 @@ def test_rig_mock_binds_the_configured_mock_host_unless_host_is_given(tmp_path):
             p.send_signal(signal.SIGTERM)
             p.communicate(timeout=20)
         assert p.returncode == 0
+
+
+def test_the_mock_control_channel_refuses_what_it_does_not_know_and_goes_on_serving(tmp_path):
+    """rig mock --control-stdin: an unknown name, bad arguments or a line that is not JSON get
+    an error answer naming the problem; the mock rig keeps running and answers the next line."""
+    from rig.commands.mock_control import CONTROLS, answer
+    from tests._session_helpers import ControlledMockRig
+
+    assert answer(None, "not json")["ok"] is False
+    assert "not one of" in answer(None, '{"id": 1, "do": "os.system"}')["error"]
+    assert "must be an object" in answer(None, '{"do": "truth.flush", "args": [1]}')["error"]
+    assert "at most" in answer(None, "x" * 5000)["error"]
+    rig = ControlledMockRig(tmp_path)
+    try:
+        with pytest.raises(RuntimeError, match="stall_mss"):
+            rig.netft.set_faults(stall_mss=1)  # the device's own check names the fault
+        with pytest.raises(RuntimeError, match="not one of"):
+            rig.control("hexapod.close")
+        assert rig.hexapod.command_log == []  # still serving; nothing has connected
+        assert rig.hexapod.pose_at(0).shape == (6,)
+        assert set(CONTROLS) >= {"netft.set_faults", "oct.close", "truth.flush"}
+    finally:
+        rig.close()
+    assert rig._proc.returncode == 0  # stdin closed: it shut down cleanly

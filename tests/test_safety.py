@@ -293,17 +293,17 @@ def test_stale_estimate_stream_trips_through_the_watchdog():
 
 
 @pytest.mark.mock_rig(overrides=LIGHT_OCT)
-def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock_rig, tmp_path):
+def test_force_limit_stop_on_the_child_rig_stops_the_hexapod_and_records_why(child_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "f", duration_s=8.0,
+        child_rig, tmp_path / "f", duration_s=8.0,
         overrides=merged(FAST, PATIENT, {"safety": {"force_limit_n": 0.25}}),
     )  # fmt: skip
     r = s.results[0]
     assert r.status == "stopped: force limit" and s.latch.is_set()
     assert s.failure is None
-    p0 = mock_rig.hexapod.pose_at(time.monotonic_ns())
+    p0 = child_rig.hexapod.pose_at(time.monotonic_ns())
     time.sleep(0.3)
-    assert np.allclose(mock_rig.hexapod.pose_at(time.monotonic_ns()), p0)  # it stays stopped
+    assert np.allclose(child_rig.hexapod.pose_at(time.monotonic_ns()), p0)  # it stays stopped
     seq = int(r.trip.detail.split("ft_sequence ")[1].split()[0])
     with open_experiment(r.path) as e:
         assert e.status == "stopped: force limit"
@@ -312,8 +312,8 @@ def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock
         i = np.flatnonzero(e["force/ft_sequence"] == seq)[0]
         tip = np.linalg.norm(e["force/tip"], axis=1)
         assert tip[i] > 0.25 and np.all(tip[:i] <= 0.25)  # the first record over the limit
-    mock_rig.truth.flush()
-    truth = open_truth(mock_rig.truth_path)
+    child_rig.truth.flush()
+    truth = open_truth(child_rig.truth_path)
     cmds, t_cmd = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
     k = np.flatnonzero(truth["netft/ft_sequence"] == seq)[0]
     t_sent = truth["netft/t_send_ns"][k]
@@ -324,10 +324,10 @@ def test_force_limit_stop_on_the_mock_rig_stops_the_hexapod_and_records_why(mock
 
 
 @pytest.mark.mock_rig(overrides=LIGHT_OCT)
-def test_stale_wrench_stream_on_the_mock_rig_trips_the_watchdog(mock_rig, tmp_path):
+def test_stale_wrench_stream_on_the_child_rig_trips_the_watchdog(child_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "w", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
-        on_start=lambda sess, plan: later(1.0, lambda: mock_rig.netft.set_faults(stall_ms=400)),
+        child_rig, tmp_path / "w", duration_s=6.0, overrides=merged(FAST, NO_LIMIT),
+        on_start=lambda sess, plan: later(1.0, lambda: child_rig.netft.set_faults(stall_ms=400)),
     )  # fmt: skip
     r = s.results[0]
     assert r.status == "stopped: stale wrench stream", r.status
@@ -335,7 +335,7 @@ def test_stale_wrench_stream_on_the_mock_rig_trips_the_watchdog(mock_rig, tmp_pa
     with open_experiment(r.path) as e:
         assert e.status == r.status
         assert any(k == "stop" and "stale wrench stream" in d for _, k, d in e.events)
-    mock_rig.truth.flush()
+    child_rig.truth.flush()
 
 
 def test_wait_settled_returns_once_the_trip_is_stopped_and_recorded():
@@ -352,12 +352,12 @@ def test_wait_settled_returns_once_the_trip_is_stopped_and_recorded():
 
 
 @pytest.mark.mock_rig(overrides=LIGHT_OCT)
-def test_a_stop_event_on_the_bus_is_an_operator_stop(mock_rig, tmp_path):
+def test_a_stop_event_on_the_bus_is_an_operator_stop(child_rig, tmp_path):
     from rig import bus
 
     with bus.Publisher("tcp://127.0.0.1:0") as panel:
         s = run_session(
-            mock_rig, tmp_path / "o", duration_s=6.0,
+            child_rig, tmp_path / "o", duration_s=6.0,
             overrides=merged(
                 FAST, NO_LIMIT, PATIENT, {"bus": {"estimate_endpoint": panel.endpoint}}
             ),

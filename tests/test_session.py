@@ -151,7 +151,10 @@ def test_commanded_and_measured_motion_agree_along_the_needle(recorded):
     e = recorded["exp"]
     pose, target = e["hexapod/pose"], e["hexapod/target"]
     lag = np.abs(pose[:, :3] - target[:, :3]).max()
-    assert lag < 0.1  # mm: the platform follows the streamed targets
+    # mm: the platform follows the streamed targets. 0.1 mm is 50 ms at the sine's peak speed
+    # (~2 mm/s); this session waits out stalls of up to 1 s (PATIENT), and a slow spell of the
+    # machine once held the target stream ~85 ms (0.18 mm): a broken stream lags by millimetres
+    assert lag < 0.25, lag
     assert np.ptp(pose[:, 2]) > 0.9  # it really moved 1-3 mm deep along the needle
 
 

@@ -39,11 +39,11 @@ from tests._session_helpers import (
 pytestmark = pytest.mark.mock_rig(overrides=LIGHT_OCT)
 
 
-def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
+def test_hexapod_disconnect_mid_experiment_aborts_cleanly(child_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT, PATIENT),
+        child_rig, tmp_path / "d", duration_s=6.0, overrides=merged(FAST, NO_LIMIT, PATIENT),
         on_start=lambda sess, plan: when(
-            lambda: written(sess) >= 60, mock_rig.hexapod.drop_clients
+            lambda: written(sess) >= 60, child_rig.hexapod.drop_clients
         ),
     )  # fmt: skip
     r = s.results[0]
@@ -56,11 +56,11 @@ def test_hexapod_disconnect_mid_experiment_aborts_cleanly(mock_rig, tmp_path):
     assert not any(t.name == "executor" and t.is_alive() for t in threading.enumerate())
 
 
-def test_a_lost_oct_mid_experiment_halts_motion_and_aborts_naming_it(mock_rig, tmp_path):
+def test_a_lost_oct_mid_experiment_halts_motion_and_aborts_naming_it(child_rig, tmp_path):
     s = run_session(
-        mock_rig, tmp_path / "o", duration_s=6.0,
+        child_rig, tmp_path / "o", duration_s=6.0,
         overrides=merged(FAST, NO_LIMIT, PATIENT_WRENCH),  # the volume watchdog at its default
-        on_start=lambda sess, plan: when(lambda: written(sess) >= 60, mock_rig.oct.close),
+        on_start=lambda sess, plan: when(lambda: written(sess) >= 60, child_rig.oct.close),
     )  # fmt: skip
     r = s.results[0]
     assert r.status.startswith("aborted: OCT lost (no volume for"), r.status
@@ -82,8 +82,8 @@ def test_malformed_config_is_refused_before_any_motion(mock_rig, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, PATIENT, LIGHT_OCT)
+def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(child_rig, tmp_path):
+    cfg = write_config(tmp_path / "rig.toml", child_rig.endpoints, NO_LIMIT, PATIENT, LIGHT_OCT)
     out = tmp_path / "runs"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "30",
@@ -113,8 +113,8 @@ def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig,
     finally:
         if proc.poll() is None:
             proc.kill()
-    mock_rig.truth.flush()
-    truth = open_truth(mock_rig.truth_path)
+    child_rig.truth.flush()
+    truth = open_truth(child_rig.truth_path)
     with open_experiment(path) as e:
         assert e.status == "recording"  # killed: never closed
         fi = e["oct/frame_index"]
@@ -127,8 +127,8 @@ def test_kill_9_mid_experiment_leaves_a_readable_file_up_to_1_s_before(mock_rig,
         assert e.n_wrench > 0 and e.n_labels >= e.n_volumes - 1  # a label may trail its volume
 
 
-def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(mock_rig, tmp_path):
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, LIGHT_OCT)
+def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(child_rig, tmp_path):
+    cfg = write_config(tmp_path / "rig.toml", child_rig.endpoints, NO_LIMIT, LIGHT_OCT)
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "rig.cli", "session", "--config", str(cfg), "--duration", "20",
            "--experiments", "2", "--out", str(out), "--session-id", "c", "--seed", "4"]  # fmt: skip
@@ -154,8 +154,8 @@ def test_ctrl_c_stops_the_hexapod_closes_the_file_and_exits_non_zero(mock_rig, t
     with open_experiment(path) as e:
         assert e.status == "stopped: operator"
         assert any(k == "stop" and "Ctrl-C" in d for _, k, d in e.events)
-    mock_rig.truth.flush()
-    truth = open_truth(mock_rig.truth_path)
+    child_rig.truth.flush()
+    truth = open_truth(child_rig.truth_path)
     cmds, t = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
     assert np.any((cmds == "#24") & (t > t_int))
     assert not (out / "c" / "exp-001.h5").exists()
@@ -286,21 +286,44 @@ def test_a_session_id_that_is_not_a_plain_name_is_refused_before_anything_connec
 
 @pytest.mark.mock_rig(overrides={**LIGHT_OCT, "mock": {"reference_time_s": 1.5}})
 def test_a_stop_while_the_hexapod_references_stops_the_first_experiment_and_names_the_stop(
-    mock_rig, tmp_path
+    child_rig, tmp_path
 ):
     """The #24 of a stop halts the referencing, which then ends with unreferenced axes: the
     session reports the stop that caused it, not a referencing error."""
-    hexapod = mock_rig.hexapod
+    hexapod = child_rig.hexapod
     when(
-        lambda: any(text.startswith("FRF") for _, text in list(hexapod.command_log)),
-        lambda: mock_rig.netft.set_faults(stall_ms=400),
+        lambda: any(text.split()[0] == "FRF" for _, text in hexapod.command_log),
+        lambda: child_rig.netft.set_faults(stall_ms=400),
     )
     s = run_session(
-        mock_rig, tmp_path / "r", duration_s=2.0, experiments=2, overrides=merged(FAST, NO_LIMIT)
+        child_rig, tmp_path / "r", duration_s=2.0, experiments=2, overrides=merged(FAST, NO_LIMIT)
     )
     assert [r.status for r in s.results] == ["stopped: stale wrench stream", "not run"]
     assert s.failure is None and s.results[0].path is None  # nothing was recorded
     assert "no wrench for" in s.results[0].trip.detail
     commands = [text for _, text in hexapod.command_log]
-    frf = commands.index(next(c for c in commands if c.startswith("FRF")))
+    frf = commands.index(next(c for c in commands if c.split()[0] == "FRF"))
     assert "#24" in commands[frf:] and not any(c.startswith("MOV") for c in commands[frf:])
+
+
+@pytest.mark.mock_rig(overrides={**LIGHT_OCT, "mock": {"reference_time_s": 1.5}})
+def test_once_a_stop_while_referencing_is_cleared_the_hexapod_references_again_and_the_next_runs(
+    child_rig, tmp_path
+):
+    """Nothing moves an unreferenced hexapod: the clear retracts nothing (the stop came before
+    any motion of the session), and the next experiment starts from a new referencing."""
+    hexapod = child_rig.hexapod
+    when(
+        lambda: any(text.split()[0] == "FRF" for _, text in hexapod.command_log),
+        lambda: child_rig.netft.set_faults(stall_ms=400),
+    )
+    s = run_session(
+        child_rig, tmp_path / "r", duration_s=2.0, experiments=2,
+        overrides=merged(FAST, NO_LIMIT), clear_stops_as="test operator",
+    )  # fmt: skip
+    assert [r.status for r in s.results] == ["stopped: stale wrench stream", "complete"]
+    assert s.failure is None
+    commands = [text for _, text in hexapod.command_log]
+    frf = [i for i, c in enumerate(commands) if c.split()[0] == "FRF"]  # not FRF? queries
+    assert len(frf) == 2  # referenced again once the stop was cleared
+    assert not any(c.startswith("MOV") for c in commands[frf[0] : frf[1]])

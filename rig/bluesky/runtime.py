@@ -188,6 +188,7 @@ class RigRuntime:
         start = np.zeros(6)
         start[2] = cfg["session"]["surface_z_mm"]
         proc.reference_tip = proc.geometry.tip(start)
+        proc.prepared = True  # referenced: a retraction may move it
 
     def height_above_surface(self, pose: np.ndarray) -> float:
         """How far the tip is above the expected surface, along the needle (mm)."""

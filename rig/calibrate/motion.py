@@ -158,6 +158,7 @@ class CalibrationRig:
             self.procedure.reference_tip = self.procedure.geometry.tip(
                 np.array([0, 0, self.cfg["session"]["surface_z_mm"], 0, 0, 0.0])
             )
+            self.procedure.prepared = True  # referenced by an earlier procedure of this rig
             return
         self.procedure.prepare()
         self._prepared = True

@@ -38,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="shut down when stdin closes (a parent process that died)",
     )
+    p.add_argument(
+        "--control-stdin",
+        action="store_true",
+        help="faults and questions as JSON lines on stdin, answers on stdout "
+        "(rig.commands.mock_control); shuts down when stdin closes",
+    )
 
 
 def _check_port(name: str, port: int) -> None:
@@ -88,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
             return 1
         sys.stdout.write(json.dumps(ready) + "\n")
         sys.stdout.flush()
-        if args.exit_on_stdin_eof:
+        if args.control_stdin:
+            threading.Thread(target=_control, args=(rig, stop), daemon=True).start()
+        elif args.exit_on_stdin_eof:
             threading.Thread(target=_watch_stdin, args=(stop,), daemon=True).start()
         while not stop.wait(0.2):
             pass
@@ -97,6 +105,16 @@ def run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     return 0
+
+
+def _control(rig, stop: threading.Event) -> None:
+    from rig.commands.mock_control import serve
+
+    try:
+        serve(rig, sys.stdin, sys.stdout, threading.Lock())
+    except (OSError, ValueError):
+        pass
+    stop.set()
 
 
 def _watch_stdin(stop: threading.Event) -> None:
