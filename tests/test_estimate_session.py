@@ -23,7 +23,7 @@ import tomli_w
 from mocks.truth import open_truth
 from recorder import open_experiment
 from rig import bus
-from tests._session_helpers import FAST, NO_LIMIT, merged, run_session
+from tests._session_helpers import FAST, LIGHT_OCT, NO_LIMIT, PATIENT_WRENCH, merged, run_session
 
 LOW_LIMIT = 0.1  # N: the needle passes it early in any 1-3 mm push; out of contact it reads ~0.01
 EPHEMERAL_BUS = {"bus": {"endpoint": "tcp://127.0.0.1:0", "estimate_endpoint": "tcp://127.0.0.1:0"}}
@@ -87,7 +87,7 @@ def _check_estimate_stop(exp_path, truth_path):
 def test_an_estimate_over_its_limit_stops_the_hexapod_and_is_recorded(trained_checkpoint, tmp_path):
     p, exp, truth = _session(tmp_path, trained_checkpoint["path"], "est", safety=ESTIMATE_SAFETY)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "estimate-based stop in experiment 000: estimate limit" in p.stdout
+    assert "estimate-based stop in experiment 000: estimate limit" in p.stdout, p.stdout
     summary = _check_estimate_stop(exp, truth)
     with open_experiment(exp) as e:
         assert summary["wrench"] > 100 and e["force/tip"].shape[1] == 3  # the sensor recorded too
@@ -110,7 +110,7 @@ def test_a_session_without_force_sensor_is_protected_by_estimates_alone(
         safety={**ESTIMATE_SAFETY, "estimate_stop": True},
     )  # fmt: skip
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "protected by the estimator alone" in p.stdout
+    assert "protected by the estimator alone" in p.stdout, p.stdout
     summary = _check_estimate_stop(exp, truth)
     with open_experiment(exp) as e:
         assert summary["wrench"] == 0 and summary["volumes"] > 10  # volumes, no wrench stream
@@ -147,7 +147,8 @@ def test_a_sensorless_session_without_estimate_protection_is_refused_before_any_
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("*.h5"))
 
 
-def test_a_stale_estimate_stream_stops_the_session(mock_rig, tmp_path):
+@pytest.mark.mock_rig(overrides=LIGHT_OCT)
+def test_a_stale_estimate_stream_stops_the_session(child_rig, tmp_path):
     """An estimator that goes quiet mid-experiment (here a stand-in publisher on the bus)."""
     with bus.Publisher("tcp://127.0.0.1:0") as est:
         quiet_after = threading.Event()
@@ -165,8 +166,8 @@ def test_a_stale_estimate_stream_stops_the_session(mock_rig, tmp_path):
         feeder.start()
         try:
             s = run_session(
-                mock_rig, tmp_path / "s", duration_s=6.0,
-                overrides=merged(FAST, NO_LIMIT, {
+                child_rig, tmp_path / "s", duration_s=6.0,
+                overrides=merged(FAST, NO_LIMIT, PATIENT_WRENCH, {
                     "bus": {"estimate_endpoint": est.endpoint},
                     "safety": {"estimate_stop": True, "estimate_stale_periods": 30}}),
                 on_start=lambda sess, plan: threading.Timer(1.0, quiet_after.set).start(),
@@ -182,8 +183,8 @@ def test_a_stale_estimate_stream_stops_the_session(mock_rig, tmp_path):
         assert e.status == r.status and e.n_estimates > 30  # about 1 s of estimates, recorded
         assert any(k == "stop" and "stale estimate stream" in d for _, k, d in e.events)
         assert e.estimator["model"] == "stand-in"
-    mock_rig.truth.flush()
-    t = open_truth(mock_rig.truth_path)
+    child_rig.truth.flush()
+    t = open_truth(child_rig.truth_path)
     assert "#24" in {c.decode() if isinstance(c, bytes) else c for c in t["hexapod/command"]}
 
 
