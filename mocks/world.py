@@ -101,26 +101,11 @@ MATERIALS: dict[str, Material] = {
 
 def rotation(u: float, v: float, w: float) -> np.ndarray:
     """R = Rx(u)·Ry(v)·Rz(w), degrees (PI's U->V->W order with moving axes)."""
-    a, b, c = math.radians(u), math.radians(v), math.radians(w)
-    ca, sa, cb, sb, cc, sc = (
-        math.cos(a),
-        math.sin(a),
-        math.cos(b),
-        math.sin(b),
-        math.cos(c),
-        math.sin(c),
-    )
-    return np.array(
-        [
-            [cb * cc, -cb * sc, sb],
-            [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
-            [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
-        ]
-    )
+    return np.array(_rotation_rows(u, v, w))
 
 
 def _rotation_rows(u: float, v: float, w: float) -> tuple:
-    """rotation(u, v, w) as nested tuples, for the world's float arithmetic."""
+    """rotation(u, v, w) as nested tuples of rows, for the world's float arithmetic."""
     a, b, c = math.radians(u), math.radians(v), math.radians(w)
     ca, sa, cb, sb, cc, sc = (
         math.cos(a),
