@@ -36,6 +36,7 @@ CONTROLS: dict[str, Callable[[Any, dict], Any]] = {
 
 def answer(rig: Any, line: str) -> dict:
     """The reply to one control line (never raises)."""
+    msg = None
     try:
         if len(line) > MAX_LINE:
             raise ValueError(f"a control line of {len(line)} characters (at most {MAX_LINE})")
@@ -50,7 +51,7 @@ def answer(rig: Any, line: str) -> dict:
         value = CONTROLS[name](rig, args)
         return {"control": msg.get("id"), "ok": True, "value": value}
     except Exception as e:  # noqa: BLE001 - a bad line must never take the mock rig down
-        ident = msg.get("id") if isinstance(locals().get("msg"), dict) else None
+        ident = msg.get("id") if isinstance(msg, dict) else None
         return {"control": ident, "ok": False, "error": f"{type(e).__name__}: {e}"}
 
 
