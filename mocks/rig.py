@@ -185,6 +185,7 @@ class MockRig:
                 material=m["material"],
                 fov_mm=tuple(o["fov_mm"]),
                 latency_ns=int(m["oct_latency_ns"]),
+                render_process=True,  # its own GIL: the other mocks' threads hold this one
             )
             oct_ready = self.oct.start()
         except BaseException:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mocks.oct import OCTMock, Renderer, Surface
+from tests._oct_helpers import draining_client
 
 DZ = 3.5 / 430
 DX = 3.0 / 32
@@ -114,3 +115,99 @@ def test_frames_acquired_with_no_client_are_counted_not_sent():
         m.close()
     assert m.stats["no_client"] >= 10 and m.stats["sent"] == 0
     assert m.stats["frames"] >= m.stats["no_client"]
+
+
+class _SentLog:
+    """The truth writer's oct_sent, kept in memory."""
+
+    def __init__(self):
+        self.sent: list[tuple[int, int, int]] = []
+
+    def oct_sent(self, t_send_ns: int, frame_index: int, t_mid_ns: int) -> None:
+        self.sent.append((t_send_ns, frame_index, t_mid_ns))
+
+
+def test_a_starved_sender_loses_old_frames_and_never_falls_seconds_behind():
+    """Each surface takes 3 periods to compute (a host too loaded to render in time): the mock
+    keeps only BACKLOG_FRAMES, so what it sends stays a few periods late, with gaps counted as
+    overrun; without that bound the lag grows by 2 periods per frame, to ~0.9 s in 1.5 s."""
+    from mocks.oct.server import BACKLOG_FRAMES
+
+    rate, period_ns = 200.0, 5_000_000
+    log = _SentLog()
+
+    def slow_surface(t_ns: int) -> Surface:
+        time.sleep(3 * period_ns / 1e9)
+        return Surface()
+
+    m = OCTMock(shape=(4, 4, 16), rate_hz=rate, surface_provider=slow_surface, truth=log)
+    with m, draining_client(m.port):
+        time.sleep(1.5)
+    assert len(log.sent) >= 10, m.stats
+    lag_ns = np.array([t_send - (t_mid + period_ns // 2) for t_send, _, t_mid in log.sent])
+    # the frames held, the one being made, its 3-period surface and the render
+    assert lag_ns.max() < (BACKLOG_FRAMES + 8) * period_ns, (lag_ns.max() / 1e6, m.stats)
+    index = np.array([k for _, k, _ in log.sent])
+    skipped = int(np.sum(np.diff(index) - 1))
+    assert m.stats["overrun"] > len(log.sent)  # most frames could not be made in time
+    # every gap is an overrun; the rest were skipped before the first frame sent or after the last
+    assert skipped <= m.stats["overrun"] <= skipped + index[0] + 6
+
+
+def test_the_render_process_gives_the_volumes_of_an_in_thread_renderer_and_names_a_failure():
+    from mocks.oct.render_process import RenderError, RenderProcess
+
+    shape, fov = (8, 8, 64), (3.0, 3.0, 3.5)
+    rp = RenderProcess(shape, fov, seed=4, material="tissue")
+    try:
+        local = Renderer(shape, fov, seed=4)
+        local.render(Surface(material="tissue"))  # the same first frame the child renders
+        for s in (
+            Surface(material="tissue"),
+            Surface(indentation_mm=0.4, tip_x_mm=0.2, roi_offset_mm=(0.3, -0.2),
+                    material="tissue", tilt_deg=(2.0, -1.0)),
+        ):  # fmt: skip
+            np.testing.assert_array_equal(rp.render(s), local.render(s))
+        with pytest.raises(RenderError, match="material = 'rubber'"):
+            rp.render(Surface(material="rubber"))
+        assert rp.render(Surface()).shape == shape  # a refused request leaves it serving
+        rp._proc.kill()
+        rp._proc.wait()
+        with pytest.raises(RenderError, match="died during a render: exit code -9"):
+            rp.render(Surface())
+    finally:
+        rp.close()
+
+
+def test_an_oct_mock_whose_render_process_dies_renders_in_its_own_thread_and_counts_it():
+    log = _SentLog()
+    m = OCTMock(shape=(4, 4, 16), rate_hz=100.0, truth=log, render_process=True)
+    with m, draining_client(m.port):
+        assert m._render_process is not None and m.renderer is None
+        time.sleep(0.3)
+        m._render_process._proc.kill()
+        time.sleep(0.5)
+        before = len(log.sent)
+        time.sleep(0.3)
+        assert len(log.sent) > before  # still sending, rendered here
+    assert m.stats["render_fallbacks"] == 1 and "exit code -9" in m.render_error
+    assert m._render_process is None and m.renderer is not None
+
+
+def test_an_oct_mock_without_room_for_a_render_buffer_starts_rendering_in_its_own_thread(
+    monkeypatch,
+):
+    import errno
+
+    from mocks.oct import render_process
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(render_process.shared_memory, "SharedMemory", full)
+    log = _SentLog()
+    m = OCTMock(shape=(4, 4, 16), rate_hz=100.0, truth=log, render_process=True)
+    with m, draining_client(m.port):
+        time.sleep(0.3)
+    assert m.stats["render_fallbacks"] == 1 and len(log.sent) > 5
+    assert "no room for its 512 byte buffer" in m.render_error and "No space" in m.render_error

@@ -15,7 +15,15 @@ the stack stamps every volume latency_ns too late until `[oct] latency_offset_ns
 The truth's oct/t_mid_ns stays the stamped mid time (what the clock fit must recover); the time
 a volume really shows is t_mid_ns - the file's `oct_latency_ns` attribute. Frames are acquired whether or not
 a client is connected, as on the real device: a client that connects late or reconnects sees the
-gap in frame_index. One client at a time; a new connection replaces the old one.
+gap in frame_index. One client at a time; a new connection replaces the old one. A sender that
+falls BACKLOG_FRAMES behind (the host too loaded to render in time, a client that stopped
+reading) loses the older frames (stat `overrun`, a gap in frame_index), as a real adapter's ring
+buffer does: the frames that go out are at most a few periods late, never seconds.
+
+Rendering: in this thread, or with `render_process=True` (the mock rig's choice) in a process of
+its own (mocks.oct.render_process: the rig's other mocks hold the GIL a third of the time, which
+made a render late by a frame on a loaded host); a failed render process is given up for this
+thread's renderer (stat `render_fallbacks`, `render_error`).
 
 Faults (constructor `faults=` or thread-safe `set_faults(...)`, each consumed as it acts):
 drop_next=n (skip sending the next n frames), drop_indices={...} (skip those frame indices),
@@ -34,12 +42,17 @@ from collections.abc import Callable
 from drivers.oct.protocol import encode_parts
 from mocks.clock import DeviceClock
 from mocks.oct.render import Renderer, Surface
+from mocks.oct.render_process import RenderError, RenderProcess
 
 SurfaceProvider = Callable[[int], Surface]
 
 # how long after t_mid the surface is taken: the world has integrated past t_mid on its 1 kHz grid
 # by then (it advances to now on each query), and the rest of the window is left for rendering
 STATE_SETTLED_NS = 1_000_000
+# frames the adapter holds for a sender that has fallen behind (a starved host rendering too
+# slowly, a client that stopped reading): older frames are lost, as a real adapter's ring buffer
+# overwrites them, so the send lag stays bounded and every frame sent keeps a real time
+BACKLOG_FRAMES = 30  # 0.5 s at 60 Hz: the hitches of a shared host lose nothing
 
 _FAULT_KEYS = (
     "drop_next",
@@ -66,6 +79,7 @@ class OCTMock:
         fov_mm: tuple[float, float, float] = (3.0, 3.0, 3.5),
         faults: dict | None = None,
         latency_ns: int = 0,
+        render_process: bool = False,
     ):
         if rate_hz <= 0:
             raise ValueError(f"rate_hz = {rate_hz}: must be > 0")
@@ -79,8 +93,13 @@ class OCTMock:
         self.surface_provider = surface_provider or self._resting_surface
         self.clock = clock or DeviceClock()
         self.truth = truth
-        self.renderer = Renderer(self.shape, fov_mm, seed)
-        self.renderer.render(Surface(material=material))  # builds the material now, not in frame 0
+        self.fov_mm, self.seed = tuple(fov_mm), int(seed)
+        self.render_process = bool(render_process)  # started with the sender (start())
+        self._render_process: RenderProcess | None = None
+        self.renderer: Renderer | None = None
+        self.render_error: str | None = None  # why the render process was given up, if it was
+        if not self.render_process:
+            self._local_renderer()
         self._faults: dict = {"drop_indices": set()}
         self._lock = threading.Lock()
         if faults:
@@ -98,10 +117,32 @@ class OCTMock:
             "disconnects": 0,
             "stalls": 0,
             "late": 0,  # frames sent more than one period after their acquisition ended
+            "overrun": 0,  # acquired while the sender was BACKLOG_FRAMES behind: never sent
             "no_client": 0,  # acquired while nobody was connected
             "connections": 0,
             "send_errors": 0,
+            "render_fallbacks": 0,  # the render process failed: rendered in this process since
         }
+
+    def _local_renderer(self) -> Renderer:
+        if self.renderer is None:
+            self.renderer = Renderer(self.shape, self.fov_mm, self.seed)
+            self.renderer.render(
+                Surface(material=self.material)
+            )  # the material now, not in frame 0
+        return self.renderer
+
+    def _render(self, surface: Surface):
+        rp = self._render_process
+        if rp is not None:
+            try:
+                return rp.render(surface)
+            except RenderError as e:
+                self._render_process = None
+                self.stats["render_fallbacks"] += 1
+                self.render_error = str(e)
+                rp.close()
+        return self._local_renderer().render(surface)
 
     def _resting_surface(self, t_ns: int) -> Surface:
         return Surface(material=self.material)
@@ -137,6 +178,14 @@ class OCTMock:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> dict:
+        if self.render_process and self._render_process is None and self.render_error is None:
+            try:
+                self._render_process = RenderProcess(
+                    self.shape, self.fov_mm, self.seed, self.material
+                )
+            except RenderError as e:
+                self.stats["render_fallbacks"] += 1
+                self.render_error = str(e)
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind((self.host, self.port))
@@ -159,6 +208,9 @@ class OCTMock:
         for t in self._threads:
             t.join(timeout=5)
         self._threads.clear()
+        rp, self._render_process = self._render_process, None
+        if rp is not None:
+            rp.close()
         for s in (self._listener, self._client):
             if s is not None:
                 s.close()
@@ -212,8 +264,17 @@ class OCTMock:
         clock = self.clock
         period_dev = 1e9 / self.rate_hz  # the device's own nominal period, device ns
         dev0 = clock.device_ns(time.monotonic_ns())
+
+        def newest_acquired() -> int:
+            return int((clock.device_ns(time.monotonic_ns()) - dev0) // period_dev) - 1
+
         k = 0
+        burst_through = -1  # the frames a stall fault queued go out late, in a burst
         while not self._stop.is_set():
+            oldest_held = newest_acquired() - BACKLOG_FRAMES + 1
+            if k > burst_through and k < oldest_held:
+                self.stats["overrun"] += oldest_held - k
+                k = oldest_held
             dev_start = dev0 + int(round(k * period_dev))
             t_mid = clock.host_ns(dev_start + int(round(period_dev / 2)))
             t_end = clock.host_ns(dev_start + int(round(period_dev)))
@@ -224,7 +285,7 @@ class OCTMock:
                 return
             surface = self.surface_provider(t_mid - self.latency_ns)
             # rendered and encoded (the payload CRC of ~1 MB takes a while) before the send is due
-            parts = encode_parts(k, dev_start, self.renderer.render(surface))
+            parts = encode_parts(k, dev_start, self._render(surface))
             self.stats["frames"] += 1
             due = t_end + clock.delay_ns()
             if not self._sleep_until(due):
@@ -234,6 +295,7 @@ class OCTMock:
                 self.stats["stalls"] += 1
                 if self._stop.wait(float(stall)):
                     return
+                burst_through = newest_acquired()
             if time.monotonic_ns() - t_end > period_dev:
                 self.stats["late"] += 1
             self._emit(k, t_mid, parts)
