@@ -14,6 +14,13 @@ for TorchScript) and run at batch 1 and 3 against the checkpoint's forward; more
 apart is an ExportError and nothing is written. The file goes to a temporary name in the output
 folder and is renamed into place; an existing output is refused unless `force`.
 
+A stateful (`*-stream`) checkpoint can instead be exported as its recurrent step (`form="step"`):
+inputs `frame` (batch, *frame) and `state` (batch, hidden, *spatial; zeros for a fresh stream),
+outputs `force_n` (batch,) and `state_out`, the state to feed with the next frame. That is what the
+live estimator runs per volume; the caller owns the resets (a new experiment, more than
+`max_gap` missing frames) and publishes nothing before `warmup` frames were stepped. Its check
+runs four steps at batch 1 and 3, each side carrying its own state.
+
 Metadata (`read_metadata`): ONNX `metadata_props`, one key per field (strings; numbers and dicts as
 JSON); TorchScript the same fields as one JSON in `_extra_files["octforce.json"]`.
 """
@@ -31,7 +38,8 @@ import re
 import tempfile
 import warnings
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,8 +53,12 @@ TOLERANCE_N = 1e-4  # exported file vs the checkpoint's forward, max over a chec
 EXTRA_HINT = "pip install 'octforce-rig[export]'"
 TS_EXTRA = "octforce.json"  # TorchScript _extra_files entry
 INPUT, OUTPUT = "window", "force_n"
+FORMS = ("window", "step")
+STEP_INPUTS, STEP_OUTPUTS = ("frame", "state"), ("force_n", "state_out")
+STEP_CHECKS = 4  # steps the check of a step file runs, each side carrying its own state
 DEFAULT_XY = (32, 32)  # [oct] shape's default x, y
-_JSON_KEYS = ("p", "f", "window", "input_shape", "preprocessing", "opset", "tolerance_n")
+_JSON_KEYS = ("p", "f", "window", "input_shape", "preprocessing", "opset", "tolerance_n", "inputs",
+              "outputs", "state_shape", "warmup", "max_gap")  # fmt: skip
 
 
 class ExportError(RuntimeError):
@@ -95,6 +107,50 @@ class WindowModel(nn.Module):
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         x = window[:, -1] if self.single else window
         return self.model(x).reshape(-1)
+
+
+class StreamStep(nn.Module):
+    """A stateful model's one recurrent step, as the live estimator runs it per frame:
+    (frame (batch, *frame), state (batch, hidden, *spatial)) -> (force_n (batch,), state_out).
+    Zeros are a fresh stream's state (the same as the model's zero initial state)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, frame: torch.Tensor, state: torch.Tensor):
+        z = self.model.encode_frames(frame.unsqueeze(1))[:, 0]
+        state = self.model.rnn.step(z, state)
+        return self.model.trunk(state).reshape(-1), state
+
+    def state_shape(self, frame: tuple) -> tuple:
+        """(hidden, *spatial) of the state for frames of this shape."""
+        with torch.no_grad():
+            z = self.model.encode_frames(torch.zeros((1, 1, *frame)))[:, 0]
+            return tuple(self.model.rnn.step(z, None).shape[1:])
+
+
+@dataclass(frozen=True)
+class Signature:
+    """What an exported graph takes and gives: `examples(n, seed)` makes a check batch of n;
+    `carry[k] = j`: output j is fed back as input k at the next of `steps` check steps."""
+
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    examples: Callable[[int, int], tuple]
+    steps: int = 1
+    carry: dict | None = None
+
+
+def window_signature(t: int, shape: tuple) -> Signature:
+    return Signature((INPUT,), (OUTPUT,), lambda n, seed: (check_input(n, t, shape, seed),))
+
+
+def step_signature(shape: tuple, state: tuple) -> Signature:
+    def make(n: int, seed: int) -> tuple:
+        return check_input(n, 1, shape, seed)[:, 0], torch.zeros((n, *state))
+
+    return Signature(STEP_INPUTS, STEP_OUTPUTS, make, STEP_CHECKS, {1: 1})
 
 
 def frame_shape(representation: str, depth: int, volume_xy: Sequence[int] = DEFAULT_XY) -> tuple:
@@ -182,19 +238,23 @@ def _onnx_reason(e: BaseException) -> str:
     return _reason(e)
 
 
-def onnx_model(module: nn.Module, example: torch.Tensor, name: str, opset: int = OPSET):
-    """`module` as an ONNX model (torch.onnx's dynamo exporter, dynamic batch axis), checked by
-    onnx.checker; ExportError naming `name` and the reason when the exporter cannot."""
+def onnx_model(module: nn.Module, example, name: str, opset: int = OPSET,
+               sig: Signature | None = None):  # fmt: skip
+    """`module` as an ONNX model (torch.onnx's dynamo exporter, one dynamic batch axis shared by
+    every input), checked by onnx.checker; ExportError naming `name` and the reason when the
+    exporter cannot. `example`: one input tensor, or a tuple of them (then `sig` names them)."""
     onnx = _require("onnx", "--format onnx")
     _require("onnxscript", "--format onnx")
     batch = torch.export.Dim("batch", min=1, max=1 << 16)
+    examples = example if isinstance(example, tuple) else (example,)
+    inputs, outputs = (sig.inputs, sig.outputs) if sig else ((INPUT,), (OUTPUT,))
     buf = io.StringIO()
     try:
         with _quiet(buf), torch.no_grad():
             prog = torch.onnx.export(
-                module, (example,), dynamo=True, opset_version=opset, input_names=[INPUT],
-                output_names=[OUTPUT], dynamic_shapes=({0: batch},), external_data=False,
-                verbose=False,
+                module, examples, dynamo=True, opset_version=opset, input_names=list(inputs),
+                output_names=list(outputs), dynamic_shapes=tuple({0: batch} for _ in examples),
+                external_data=False, verbose=False,
             )  # fmt: skip
         proto = prog.model_proto
         onnx.checker.check_model(proto)
@@ -205,62 +265,84 @@ def onnx_model(module: nn.Module, example: torch.Tensor, name: str, opset: int =
     return proto
 
 
-def torchscript_module(module: nn.Module, example: torch.Tensor, name: str):
+def torchscript_module(module: nn.Module, example, name: str):
     """`module` traced to TorchScript (the time loop unrolled to the fixed T); ExportError naming
-    `name` and the reason when tracing fails."""
+    `name` and the reason when tracing fails. `example`: a tensor or a tuple of them."""
+    examples = example if isinstance(example, tuple) else (example,)
     buf = io.StringIO()
     try:
         with _quiet(buf), torch.no_grad():
-            return torch.jit.trace(module, (example,), check_trace=True)
+            return torch.jit.trace(module, examples, check_trace=True)
     except Exception as e:
         raise ExportError(f"model {name} cannot be traced to TorchScript: {_reason(e)}") from None
 
 
-def _onnx_run(data: bytes):
+def _onnx_run(data: bytes, sig: Signature):
     ort = _require("onnxruntime", "checking the ONNX file")
     opts = ort.SessionOptions()
     opts.log_severity_level = 3
     sess = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
-    return lambda x: sess.run([OUTPUT], {INPUT: x.numpy()})[0]
 
-
-def _torchscript_run(data: bytes):
-    ts = torch.jit.load(io.BytesIO(data), map_location="cpu")
-
-    def run(x):
-        with torch.no_grad():
-            return ts(x).numpy()
+    def run(*xs):
+        return sess.run(
+            list(sig.outputs), {k: x.numpy() for k, x in zip(sig.inputs, xs, strict=True)}
+        )
 
     return run
 
 
-def _verify(name: str, fmt: str, data: bytes, module: nn.Module, t: int, shape: tuple) -> float:
-    """The max |difference| (N) between the exported file, loaded back, and `module` at batch 1
-    and 3; ExportError beyond TOLERANCE_N."""
+def _torchscript_run(data: bytes, sig: Signature):
+    ts = torch.jit.load(io.BytesIO(data), map_location="cpu")
+
+    def run(*xs):
+        with torch.no_grad():
+            out = ts(*xs)
+        return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+    return run
+
+
+def _outputs(module: nn.Module, xs: tuple) -> list[np.ndarray]:
+    with torch.no_grad():
+        out = module(*xs)
+    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def _verify(name: str, fmt: str, data: bytes, module: nn.Module, sig: Signature) -> float:
+    """The max |difference| between the exported file, loaded back, and `module` at batch 1 and
+    3 (over `sig.steps` steps, each side fed its own carried outputs); ExportError beyond
+    TOLERANCE_N (N for the force, the state's own units for a carried state)."""
     try:
-        run = _onnx_run(data) if fmt == "onnx" else _torchscript_run(data)
+        run = (_onnx_run if fmt == "onnx" else _torchscript_run)(data, sig)
     except ExportUnavailable:
         raise
     except Exception as e:
         raise ExportError(f"model {name}: the {fmt} file does not load: {_reason(e)}") from None
     worst = 0.0
     for n in (1, 3):
-        x = check_input(n, t, shape, seed=n)
-        with torch.no_grad():
-            want = module(x).numpy()
-        got = np.asarray(run(x), dtype=np.float64)
-        if got.shape != want.shape:
-            raise ExportError(
-                f"model {name}: the {fmt} file gives shape {got.shape} at batch {n}, "
-                f"the checkpoint {want.shape}"
-            )
-        diff = float(np.max(np.abs(got - want)))
-        if not np.isfinite(diff) or diff > TOLERANCE_N:
-            raise ExportError(
-                f"model {name}: the {fmt} file differs from the checkpoint's forward by {diff:.3g} "
-                f"N at batch {n} (limit {TOLERANCE_N:g} N)"
-            )
-        worst = max(worst, diff)
+        mine = theirs = sig.examples(n, seed=n)
+        for step in range(sig.steps):
+            want = _outputs(module, mine)
+            got = [np.asarray(g, dtype=np.float64) for g in run(*theirs)]
+            at = f"batch {n}" + (f", step {step + 1}" if sig.steps > 1 else "")
+            for out, w, g in zip(sig.outputs, want, got, strict=True):
+                if g.shape != w.shape:
+                    raise ExportError(f"model {name}: the {fmt} file gives {out} of shape "
+                                      f"{g.shape} at {at}, the checkpoint {w.shape}")  # fmt: skip
+                diff = float(np.max(np.abs(g - w)))
+                if not np.isfinite(diff) or diff > TOLERANCE_N:
+                    unit = " N" if out == OUTPUT else ""
+                    raise ExportError(
+                        f"model {name}: the {fmt} file's {out} differs from the checkpoint's "
+                        f"forward by {diff:.3g}{unit} at {at} (limit {TOLERANCE_N:g}{unit})"
+                    )
+                worst = max(worst, diff) if out == OUTPUT else worst
+            if sig.carry:
+                nxt = sig.examples(n, seed=100 * n + step + 1)
+                mine = tuple(torch.from_numpy(want[sig.carry[k]]) if k in sig.carry else x
+                             for k, x in enumerate(nxt))  # fmt: skip
+                theirs = tuple(torch.from_numpy(got[sig.carry[k]].astype(np.float32))
+                               if k in sig.carry else x for k, x in enumerate(nxt))  # fmt: skip
     return worst
 
 
@@ -313,12 +395,13 @@ def export_module(
     fmt: str,
     out: str | os.PathLike,
     meta: dict,
-    example: torch.Tensor,
+    example,
     force: bool = False,
+    sig: Signature | None = None,
 ) -> dict:
-    """Export a window module (input (batch, T, *frame) -> (batch,) N), check it, write it with
-    `meta` (str, numbers, dicts); returns the metadata written. `meta["model"]` names it in
-    errors."""
+    """Export a module, check it, write it with `meta` (str, numbers, dicts); returns the
+    metadata written. Without `sig` a window module (`example` (batch, T, *frame) -> (batch,) N);
+    with one, `example` is the tuple of its inputs. `meta["model"]` names it in errors."""
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: must be one of {', '.join(FORMATS)}")
     out = Path(out)
@@ -326,17 +409,27 @@ def export_module(
         raise _exists(out)
     module = module.eval()
     name = str(meta.get("model", type(module).__name__))
-    t, shape = int(example.shape[1]), tuple(int(s) for s in example.shape[2:])
+    if sig is None:
+        t, shape = int(example.shape[1]), tuple(int(s) for s in example.shape[2:])
+        sig = window_signature(t, shape)
+        form = {"form": "window", "window": t, "input": INPUT, "output": OUTPUT,
+                "input_shape": ["batch", t, *shape]}  # fmt: skip
+        what = f"window model {name}: {INPUT} -> {OUTPUT} (N)"
+    else:
+        shapes = [["batch", *(int(s) for s in x.shape[1:])] for x in example]
+        form = {"form": "step", "input": sig.inputs[0], "output": sig.outputs[0],
+                "inputs": list(sig.inputs), "outputs": list(sig.outputs),
+                "input_shape": shapes[0], "state_shape": shapes[1]}  # fmt: skip
+        what = f"stream step {name}: {', '.join(sig.inputs)} -> {', '.join(sig.outputs)}"
     meta = {
-        "format": EXPORT_FORMAT, **meta, "window": t, "input": INPUT, "output": OUTPUT,
-        "input_shape": ["batch", t, *shape], "units": "N", "tolerance_n": TOLERANCE_N,
+        "format": EXPORT_FORMAT, **meta, **form, "units": "N", "tolerance_n": TOLERANCE_N,
         "exporter": f"torch {torch.__version__}",
     }  # fmt: skip
     if fmt == "onnx":
-        proto = onnx_model(module, example, name)
+        proto = onnx_model(module, example, name, sig=sig)
         opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), OPSET)
         meta["opset"] = int(opset)
-        proto.doc_string = f"octforce-rig window model {name}: {INPUT} -> {OUTPUT} (N)"
+        proto.doc_string = f"octforce-rig {what}"
         del proto.metadata_props[:]
         for k, v in meta.items():
             entry = proto.metadata_props.add()
@@ -347,7 +440,7 @@ def export_module(
         buf = io.BytesIO()
         torch.jit.save(ts, buf, _extra_files={TS_EXTRA: json.dumps(meta, indent=1)})
         data = buf.getvalue()
-    meta["max_diff_n"] = _verify(name, fmt, data, module, t, shape)
+    meta["max_diff_n"] = _verify(name, fmt, data, module, sig)
     _write_atomically(data, out, force)
     return meta
 
@@ -358,14 +451,19 @@ def export_checkpoint(
     out: str | os.PathLike,
     force: bool = False,
     volume_xy: Sequence[int] = DEFAULT_XY,
+    form: str = "window",
 ) -> dict:
     """Export a checkpoint of `rig train` (read by inference.checkpoint: a bad file is a
-    CheckpointError); returns the metadata written (plus `max_diff_n`, the check's result)."""
+    CheckpointError) in `form` "window" or, for a stateful model, "step"; returns the metadata
+    written (plus `max_diff_n`, the check's result)."""
     from inference import models
     from inference.checkpoint import load_model
+    from inference.runtime import MAX_GAP
 
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: must be one of {', '.join(FORMATS)}")
+    if form not in FORMS:
+        raise ValueError(f"form {form!r}: must be one of {', '.join(FORMS)}")
     if fmt == "onnx":  # the missing extra is said before anything is read
         for mod in ("onnx", "onnxscript", "onnxruntime"):
             _require(mod, "--format onnx")
@@ -374,7 +472,12 @@ def export_checkpoint(
         raise _exists(out)
     model, ckpt = load_model(checkpoint, "cpu")
     model = model.float()
-    single = not models.info(ckpt["model"]).temporal
+    info = models.info(ckpt["model"])
+    if form == "step" and not info.stateful:
+        stream = ", ".join(n for n in models.NAMES if models.info(n).stateful)
+        raise ExportError(f"model {ckpt['model']} is not stateful: the step form is the "
+                          f"recurrent step of a stream model ({stream})")  # fmt: skip
+    single = not info.temporal
     t = 1 if single else int(ckpt["p"])
     prep = dict(ckpt["preprocessing"])
     shape = frame_shape(ckpt["representation"], int(prep.get("depth", 32)), volume_xy)
@@ -384,6 +487,11 @@ def export_checkpoint(
         "checkpoint": Path(checkpoint).name, "checkpoint_sha256": file_digest(checkpoint),
         "stack_version": stack_version(),
     }  # fmt: skip
+    if form == "step":
+        step = StreamStep(model).eval()
+        sig = step_signature(shape, step.state_shape(shape))
+        meta.update(warmup=int(ckpt["p"]), max_gap=MAX_GAP)
+        return export_module(step, fmt, out, meta, sig.examples(2, 0), force, sig)
     return export_module(WindowModel(model, single), fmt, out, meta, check_input(2, t, shape),
                          force)  # fmt: skip
 

@@ -291,7 +291,7 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
         log(f"resumed from {spath} at epoch {start_epoch}, step {step}")
     net = SequenceForward(model) if stateful else model
     net = nn.parallel.DistributedDataParallel(net) if distributed else net
-    tbptt = TBPTT(net)
+    tbptt = TBPTT(net) if stateful else None
     eval_model = copy.deepcopy(model)
     loss_fn = nn.MSELoss()
     train_names, val_names = train_set.names, val_set.names if val_set else []

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from recorder.sync import Labeler
-from recorder.writer import ExperimentWriter, WriteError, WriterError
+from recorder.writer import ExperimentWriter, WriteError, WriterError, check_int
 
 MAX_GAP_EVENTS = 100  # per stream; further gaps are only counted
 
@@ -190,7 +190,8 @@ class Recorder:
                         f"oct/volume: shape {np.shape(v.data)} dtype {v.data.dtype}, expected "
                         f"{w.volume_shape} uint16"
                     )
-                int(v.frame_index), int(v.t_ns), int(v.t_recv_ns)
+                for name in ("frame_index", "t_ns", "t_recv_ns"):  # appended later, untried
+                    check_int(f"oct/{name}", getattr(v, name))
             except (WriterError, TypeError, ValueError, AttributeError) as e:
                 self._reject("volume", e)
                 continue

@@ -85,6 +85,9 @@ class WriterError(ValueError):
     """Bad input to the writer; the message names the field, what it got and what it needs."""
 
 
+INT64_MAX = (1 << 63) - 1
+
+
 def _field(name: str, value: Any, shape: tuple[int, ...], kind: str) -> np.ndarray:
     """Check one value's shape and kind ('i' integer, 'f' real, 'b' bool, 'u2' exact uint16)."""
     a = np.asarray(value)
@@ -96,12 +99,19 @@ def _field(name: str, value: Any, shape: tuple[int, ...], kind: str) -> np.ndarr
     elif kind == "i":
         if a.dtype.kind not in "iu":
             raise WriterError(f"{name}: dtype {a.dtype}, expected an integer type")
+        if a.dtype == np.uint64 and a.size and int(a.max()) > INT64_MAX:  # else wrapped to < 0
+            raise WriterError(f"{name} = {int(a.max())}: over the file's int64 maximum {INT64_MAX}")
     elif kind == "f":
         if a.dtype.kind not in "iuf":
             raise WriterError(f"{name}: dtype {a.dtype}, expected a real number type")
     elif kind == "b" and a.dtype.kind not in "biu":
         raise WriterError(f"{name}: dtype {a.dtype}, expected bool")
     return a
+
+
+def check_int(name: str, value: Any) -> int:
+    """One integer as the file will hold it (int64), or a WriterError naming it and the limit."""
+    return int(_field(name, int(value), (), "i"))
 
 
 def _status_ok(status: str) -> bool:

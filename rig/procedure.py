@@ -20,7 +20,7 @@ import datetime as _dt
 import json
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,13 +29,13 @@ import numpy as np
 
 from drivers.hexapod.client import GcsError, HexapodConnectionLost
 from recorder.recorder import Recorder
-from recorder.transform import pi_rotation
 from recorder.writer import ExperimentWriter, check_free_space, expected_bytes
 from rig import safety
 from rig import trajectory as tr
 from rig.config import Config
 from rig.devices import DeviceLost, RigDevices, SessionError
 from rig.fanout import StreamFanout
+from rig.geometry import ToolGeometry, surface_normal
 from rig.plan import ExperimentPlan
 from rig.protection import SafetyPath
 
@@ -63,37 +63,6 @@ class ExperimentResult:
 
 class Tripped(Exception):
     """The latch was set while the procedure was preparing a move."""
-
-
-def rotation(u: float, v: float, w: float) -> np.ndarray:
-    """PI's platform rotation R = Rx(U)·Ry(V)·Rz(W), degrees."""
-    return pi_rotation((u, v, w))
-
-
-def surface_normal(tilt_deg: Sequence[float]) -> np.ndarray:
-    """The surface's upward normal for a tilt about X, then Y (degrees; as the mock world's)."""
-    return rotation(float(tilt_deg[0]), float(tilt_deg[1]), 0.0) @ np.array([0.0, 0.0, 1.0])
-
-
-class ToolGeometry:
-    """Where the needle tip is for a platform pose, and the pose that puts it somewhere."""
-
-    def __init__(self, tool: Mapping[str, Any]):
-        axis = np.asarray(tool["needle_axis"], float)
-        self.axis = axis / np.linalg.norm(axis)
-        self.sensor_offset = np.asarray(tool["sensor_offset_mm"], float)
-        self.tip_platform = self.sensor_offset + float(tool["needle_length_mm"]) * self.axis
-
-    def needle_world(self, orientation: Sequence[float]) -> np.ndarray:
-        return rotation(*orientation) @ self.axis
-
-    def tip(self, pose: Sequence[float]) -> np.ndarray:
-        p = np.asarray(pose, float)
-        return p[:3] + rotation(*p[3:]) @ self.tip_platform
-
-    def pose_for_tip(self, tip_world: Sequence[float], orientation: Sequence[float]) -> np.ndarray:
-        xyz = np.asarray(tip_world, float) - rotation(*orientation) @ self.tip_platform
-        return np.concatenate([xyz, np.asarray(orientation, float)])
 
 
 def check_space(cfg: Config, out_dir: Path, plan: ExperimentPlan, has_sensor: bool) -> None:

@@ -36,16 +36,9 @@ from rig.config import Config, ConfigError, load
 from rig.console import Decide, named_operator, never_clear, summary_table
 from rig.devices import DeviceLost, RigDevices, SessionError
 from rig.fanout import StreamFanout
+from rig.geometry import ToolGeometry, rotation
 from rig.plan import ExperimentPlan, plan_experiments, to_max_depth
-from rig.procedure import (
-    ExperimentResult,
-    Procedure,
-    ToolGeometry,
-    Tripped,
-    check_space,
-    describe,
-    rotation,
-)
+from rig.procedure import ExperimentResult, Procedure, Tripped, check_space, describe
 from rig.protection import SafetyPath
 
 __all__ = [

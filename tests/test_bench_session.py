@@ -190,3 +190,28 @@ def test_a_stale_stop_line_gives_the_gap_that_tripped():
     line = "STOP: stale volume stream: no volume for 200.9 ms (limit 200.0 ms)"
     assert session.stale_trip_gap(["STOP: force limit: 1.6 N", line])["trip_gap_ms"] == 200.9
     assert session.stale_trip_gap(["STOP: force limit: |F| 1.62 N > 1.5 N"]) == {}
+
+
+def test_the_soak_tells_real_force_limit_stops_from_false_trips():
+    import argparse
+
+    soak = [{"sid": "soak-000", "status": "complete"},
+            {"sid": "soak-001", "status": "stopped: force limit"},
+            {"sid": "soak-002", "status": "stopped: stale wrench stream", "trip_gap_ms": 117.6}]  # fmt: skip
+    text = "\n".join(session._soak(soak, argparse.Namespace(soak_duration=30.0), {"wrench": 100}))
+    assert "**1 complete, 1 false trips, 1 real stops (force limit)**" in text
+    assert "(soak-002: stopped: stale wrench stream)" in text and "soak-001" not in text
+    assert "117.6 ms against the 100 ms stale limit" in text
+
+
+def test_the_bench_sessions_plan_short_of_the_force_limit_unless_the_config_says(tmp_path):
+    import tomllib
+
+    path = session.session_config(tmp_path / "a.toml", None, 5555)
+    cfg = tomllib.loads(path.read_text())
+    assert cfg["session"]["depth_max_mm"] == session.BENCH_DEPTH_MAX_MM == 2.0
+    assert cfg["bus"]["estimate_endpoint"] == "tcp://127.0.0.1:5555"
+    user = tmp_path / "user.toml"
+    user.write_text("[session]\ndepth_max_mm = 2.8\n")
+    cfg = tomllib.loads(session.session_config(tmp_path / "b.toml", user, 5555).read_text())
+    assert cfg["session"]["depth_max_mm"] == 2.8

@@ -152,7 +152,11 @@ def test_the_volume_reading_is_the_next_volume_with_its_depth_map(bench):
     truth = truth_until(mock, int(events[-1]["data"]["rig-volume-t_ns"]), frame=frames[-1])
     i = np.searchsorted(truth["oct/frame_index"], frames[-1])
     err_ms = abs(events[-1]["data"]["rig-volume-t_ns"] - int(truth["oct/t_mid_ns"][i])) / 1e6
-    assert err_ms < 2.0, f"volume t_ns {err_ms:.3f} ms from the true mid-acquisition time"
+    # the reading carries its frame's mid-acquisition time: within half a period of the truth,
+    # where its arrival (half a period or more after) or the next frame would not be. How close
+    # the de-jittered time comes (0.1-1.4 ms here on a quiet host: the floor of the mock's send
+    # delays, which rises with load) is the grabber's, tested in test_oct_stream and test_session
+    assert err_ms < 1000 / 60 / 2, f"volume t_ns {err_ms:.3f} ms from the true mid-acquisition time"
 
 
 def test_a_tare_in_contact_is_refused_and_one_out_of_contact_reads_zero(bench):
@@ -197,6 +201,39 @@ def test_stop_sends_the_immediate_stop_and_fails_the_move_without_tripping_the_l
     assert not rig.runtime.latch.is_set()
     bench["RE"](bps.mv(rig.hexapod.z, -11.0))  # and the next move goes
     assert abs(call_in_bluesky_event_loop(rig.hexapod.z.refresh()) + 11.0) < 0.01
+
+
+def test_a_stop_while_the_move_reads_its_pose_sends_no_mov_and_fails_the_move(bench, monkeypatch):
+    """A stop that comes before the MOV is sent (the move still reading its start pose, slow on
+    a busy host) was overwritten by the move's own start: the move then went through (found
+    when a slow spell made the test above see no MoveStopped)."""
+    rig, mock = bench["rig"], bench["mock"]
+    motion = rig.hexapod.z._motion
+    hx = rig.runtime.devices.hexapod
+    real = hx.position
+    z0 = call_in_bluesky_event_loop(rig.hexapod.z.refresh())
+
+    def slow_position():
+        time.sleep(0.5)
+        return real()
+
+    t0 = time.monotonic_ns()
+
+    async def stop_early():
+        motion._pose = None  # not the cached pose: the move asks the controller
+        monkeypatch.setattr(hx, "position", slow_position)
+        status = rig.hexapod.z.set(z0 + 3.0)
+        await asyncio.sleep(0.1)  # the move is reading its pose
+        await rig.hexapod.z.stop(success=False)
+        with pytest.raises(MoveStopped, match="before its MOV"):
+            await status
+
+    call_in_bluesky_event_loop(stop_early(), timeout=20)
+    monkeypatch.undo()
+    cmds = commands_since(mock, t0)
+    assert "#24" in cmds and not any(c.startswith("MOV") for c in cmds), cmds
+    assert abs(call_in_bluesky_event_loop(rig.hexapod.z.refresh()) - z0) < 0.01
+    assert not rig.runtime.latch.is_set()
 
 
 def test_a_scan_past_the_force_limit_is_stopped_by_the_latch_and_fails_the_run(bench):

@@ -1,5 +1,5 @@
 """`rig calibrate latency`: the lag fit on its own, the command on the mock rig (the hidden 4 ms
-recovered within 0.5 ms), and a session calibrated before its first experiment: the latency in
+recovered within 1 ms), and a session calibrated before its first experiment: the latency in
 its file's attributes, and its labels closer to the truth than the uncalibrated ones."""
 
 from __future__ import annotations
@@ -53,7 +53,10 @@ def test_on_the_mock_the_command_recovers_the_hidden_latency(tmp_path):
     got = tomllib.loads(out.read_text())["oct"]["latency_offset_ns"]
     hidden = open_truth(truth).attrs["oct_latency_ns"]
     print(f"latency: hidden {hidden / 1e6:.3f} ms, recovered {-got / 1e6:.3f} ms")
-    assert abs(-got - hidden) < 500_000  # 0.5 ms
+    # 0.00-0.15 ms on a quiet host, up to 0.64 ms in a slow spell of a loaded one (both clocks it
+    # compares are host receive times; docs/calibration.md): 1 ms is 1/17 of a frame, a quarter
+    # of the latency it corrects
+    assert abs(-got - hidden) < 1_000_000
     assert out.with_suffix(".png").exists()
 
 

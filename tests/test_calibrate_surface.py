@@ -14,7 +14,7 @@ from mocks.truth import open_truth
 from rig import cli
 from rig.calibrate.surface import fit_plane, joint_onsets, onset, pattern, tilt_of
 from rig.config import load
-from rig.procedure import surface_normal
+from rig.geometry import surface_normal
 from tests._session_helpers import ChildMockRig
 
 SLACK = {"safety": {"wrench_stale_periods": 1000, "volume_stale_periods": 120}}

@@ -29,6 +29,7 @@ LOW_LIMIT = 0.1  # N: the needle passes it early in any 1-3 mm push; out of cont
 EPHEMERAL_BUS = {"bus": {"endpoint": "tcp://127.0.0.1:0", "estimate_endpoint": "tcp://127.0.0.1:0"}}
 # a loaded 2-core machine can hold an estimate back a few hundred ms: a stale stream is 1 s here
 ESTIMATE_SAFETY = {"estimate_limit_n": LOW_LIMIT, "estimate_stale_periods": 60}
+STALE_LIMIT_NS = 60 * 1_000_000_000 // 60  # those 60 periods at the mock's 60 Hz
 
 
 def _session(tmp_path, ckpt, sid: str, *extra_args: str, safety: dict | None = None):
@@ -61,11 +62,14 @@ def _check_estimate_stop(exp_path, truth_path):
         assert len(k) == 1 and force[k[0]] > LOW_LIMIT  # the estimate that tripped is on file
         assert np.all(force[: k[0]] <= LOW_LIMIT)  # and it was the first one over the limit
         t_trip_recv = int(e["estimate/t_recv_ns"][k[0]])
-        # every estimate names a recorded volume and carries its time; only the first one or two
-        # may be of a volume received just before the recording began
+        # every estimate names a recorded volume and carries its time, but for the first few: the
+        # estimator's backlog when the recording began, volumes acquired less than the estimate
+        # stream's stale limit before the first recorded one (a loaded host holds more of them)
         t_by_frame = dict(zip(e["oct/frame_index"].tolist(), e["oct/t_ns"].tolist(), strict=True))
         inside = fi >= e["oct/frame_index"][0]
-        assert np.count_nonzero(~inside) <= 2 and np.all(inside[np.argmax(inside) :])
+        assert np.all(inside[np.argmax(inside) :])
+        backlog_ns = int(e["oct/t_ns"][0]) - e["estimate/t_ns"][~inside]
+        assert np.all((backlog_ns > 0) & (backlog_ns < STALE_LIMIT_NS)), backlog_ns
         assert set(fi[inside].tolist()) <= set(t_by_frame)
         assert [t_by_frame[f] for f in fi[inside].tolist()] == e["estimate/t_ns"][inside].tolist()
         assert np.all(np.diff(e["estimate/seq"]) >= 1) and np.all(e["estimate/horizon"] == 0)
@@ -249,7 +253,10 @@ def test_a_session_stops_cleanly_when_its_estimator_is_killed(tmp_path):
         assert e.n_estimates > 30  # estimates were recorded until the kill
         stops = [(t, d) for t, k, d in e.events if k == "stop"]
         assert len(stops) == 1 and "no estimate for" in stops[0][1], stops
-        assert int(e["estimate/t_recv_ns"][-1]) < t_kill  # none after the estimator died
+        # none after the estimator died: the newest estimate is for a volume acquired before the
+        # kill; what arrives after it was already in flight on the bus (7 ms once on CI)
+        assert int(e["estimate/t_ns"][-1]) < t_kill
+        assert int(e["estimate/t_recv_ns"][-1]) < t_kill + 500_000_000
     t = open_truth(truth)
     cmds = [c.decode() if isinstance(c, bytes) else c for c in t["hexapod/command"]]
     stops_at = t["hexapod/t_recv_ns"][[c == "#24" for c in cmds]]

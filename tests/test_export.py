@@ -1,7 +1,9 @@
 """`rig export`: every model of the zoo, with tiny random weights in a checkpoint as `rig train`
 writes it, exported to ONNX (run here in onnxruntime) and TorchScript (run by torch.jit.load) and
 compared with the checkpoint's own forward on the same windows; the metadata read back; the
-exported ONNX file gives the number the live estimator publishes; and every refusal (a bad
+exported ONNX file gives the number the live estimator publishes; a stream model's recurrent step
+(frame, state in; force, state out) steps as its forward_sequence and as the live estimator; and
+every refusal (a bad
 checkpoint, an unknown format, an existing output, a missing extra, an op ONNX lacks, a graph that
 disagrees with the model)."""
 
@@ -159,6 +161,97 @@ def test_exported_onnx_gives_the_number_the_live_estimator_publishes(name, p, tm
     for live, onnx_force in published:
         assert abs(live - onnx_force) <= TOL_N
     assert np.ptp([live for live, _ in published]) > 1e-3  # the windows differ
+
+
+STREAM = [n for n in models.NAMES if models.info(n).stateful]
+
+
+def frames_of(name: str, n: int, seed: int) -> np.ndarray:
+    """(n, *frame) float32 in [0, 1]: the frames of one stream (a temporal model's window)."""
+    return window_of(name, n, 1, seed)[0]
+
+
+@pytest.mark.parametrize("name", STREAM)
+def test_a_stream_models_step_exports_and_stepped_from_zeros_equals_its_forward_sequence(
+    name, tmp_path, capsys
+):
+    """Each file fed its own state_out back, frame after frame: the forces the checkpoint's
+    forward_sequence gives over the whole stream from a zero state, and the same final state."""
+    import onnxruntime as ort
+
+    p = 3
+    ckpt = write_checkpoint(tmp_path, name, p, 0)
+    onnx_path, ts_path = tmp_path / "step.onnx", tmp_path / "step.ts.pt"
+    assert rig_export(ckpt, "onnx", onnx_path, "--step") == 0
+    assert rig_export(ckpt, "torchscript", ts_path, "--step") == 0
+    said = capsys.readouterr().out
+    assert "inputs frame" in said and "state_out" in said and f"{p} frames before" in said
+    frames = frames_of(name, 7, seed=4)
+    model, _ = load_model(ckpt)
+    with torch.no_grad():
+        want, want_state = model.forward_sequence(torch.from_numpy(frames)[None])
+    want = want[0].numpy()
+    assert np.ptp(want) > 10 * TOL_N  # a step that ignored its frame or state would show
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["frame", "state"]
+    assert [o.name for o in sess.get_outputs()] == ["force_n", "state_out"]
+    ts = torch.jit.load(str(ts_path))
+    meta = ex.read_metadata(onnx_path)
+    assert meta == {**ex.read_metadata(ts_path), "file_format": "onnx", "opset": ex.OPSET}
+    assert (meta["form"], meta["warmup"], meta["max_gap"]) == ("step", p, 3)
+    assert meta["inputs"] == ["frame", "state"] and meta["outputs"] == ["force_n", "state_out"]
+    assert meta["input_shape"] == ["batch", *frames.shape[1:]]
+    assert meta["state_shape"] == ["batch", *want_state.shape[1:]]
+    state = np.zeros((1, *meta["state_shape"][1:]), np.float32)
+    ts_state = torch.from_numpy(state)
+    for i, frame in enumerate(frames):
+        force, state = sess.run(None, {"frame": frame[None], "state": state})
+        with torch.no_grad():
+            ts_force, ts_state = ts(torch.from_numpy(frame[None]), ts_state)
+        assert abs(float(force[0]) - want[i]) <= TOL_N, (i, float(force[0]), want[i])
+        assert abs(float(ts_force[0]) - want[i]) <= TOL_N, i
+    assert np.max(np.abs(state - want_state.numpy())) <= TOL_N
+    assert np.max(np.abs(ts_state.numpy() - want_state.numpy())) <= TOL_N
+
+
+def test_the_exported_step_gives_the_numbers_the_live_estimator_publishes(tmp_path):
+    """Raw (32, 32, 430) volumes into the streaming estimator (mode "state", fp32, its own
+    preprocessing) and, preprocessed by it, frame by frame into the ONNX step: the same force
+    at every estimate from the warm-up on, also when estimates skip frames."""
+    import onnxruntime as ort
+
+    from inference.runtime import StreamingEstimator
+    from tests._model_data import render
+
+    name, p = "cgru-resnet2d-stream", 2
+    ckpt = write_checkpoint(tmp_path, name, p, 0, depth=32, xy=(32, 32))
+    out = tmp_path / "step.onnx"
+    meta = ex.export_checkpoint(ckpt, "onnx", out, volume_xy=(32, 32), form="step")
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    est = StreamingEstimator.from_checkpoint(ckpt, "cpu", bf16=False)
+    assert est.mode == "state"
+    state = np.zeros((1, *meta["state_shape"][1:]), np.float32)
+    rng = np.random.default_rng(3)
+    published = []
+    for i, force in enumerate([0.0, 0.1, 0.3, 0.2, 0.4, 0.1, 0.35]):
+        volume = render(force, rng, seed=i)
+        est.push(volume, i, 0)
+        frame = est.preprocess(volume).numpy()[None]
+        onnx_force, state = sess.run(None, {"frame": frame, "state": state})
+        if est.ready() and i != 3:  # no estimate at frame 3: two frames stepped at frame 4
+            published.append((est.estimate(), float(onnx_force[0])))
+    assert len(published) == 7 - (p - 1) - 1
+    for live, onnx_force in published:
+        assert abs(live - onnx_force) <= TOL_N
+    assert np.ptp([live for live, _ in published]) > 1e-3
+
+
+def test_the_step_form_of_a_windowed_model_is_refused_naming_it(tmp_path, capsys):
+    ckpt = write_checkpoint(tmp_path, "resnet2d-s", 1, 0)
+    assert rig_export(ckpt, "onnx", tmp_path / "m.onnx", "--step") == 1
+    err = capsys.readouterr().err
+    assert "model resnet2d-s is not stateful" in err and "cgru-resnet3d-stream" in err
+    assert not (tmp_path / "m.onnx").exists()
 
 
 def test_missing_or_corrupt_checkpoint_is_exit_3_naming_the_file(tmp_path, capsys):

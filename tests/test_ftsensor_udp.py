@@ -111,6 +111,7 @@ def test_buffered_mode_delivers_every_record_of_multi_record_datagrams(rig):
     assert mock.stats["sent_datagrams"] * 8 >= mock.stats["sent_records"] > 1500
     assert [x.rdt_sequence for x in out] == list(range(1, len(out) + 1))
     assert s.counters["lost"] == 0 and len(out) == mock.stats["sent_records"]
+    assert all(x.t_ns <= x.t_recv_ns for x in out)  # 8 records, one receive time: none after it
 
 
 def test_sample_count_stops_after_that_many_records(rig):
@@ -320,6 +321,29 @@ def test_dejittered_times_track_the_send_times_under_1ms_jitter_and_1000ppm_drif
     assert rms < raw_rms
     # the device runs 1000 ppm fast; the fit's slope over a 2 s window is good to ~50 ppm
     assert st["rate_ns_per_count"] == pytest.approx(2e6 / (1 + 1000e-6), rel=2e-4)
+
+
+def test_dejittered_times_stay_on_the_send_times_through_400ms_receive_stalls(rig):
+    """The link holds the datagrams for 400 ms, twice, and delivers each hold in one burst (as
+    a receive thread that stalls sees them). The fit leaves the stalled bins out: the times stay
+    within a period of the send times (the earlier fit was pulled tens of ms off)."""
+    make, sensor = rig
+    truth = TruthRows()
+    clock = DeviceClock(offset_ns=1_500_000_000, drift_ppm=100.0, jitter_ns=1_000_000, seed=3)
+    mock, ready = make(rate_hz=500.0, clock=clock, truth=truth)
+    s = sensor(mock, ready)
+    holds = [threading.Timer(at, mock.set_faults, kwargs={"hold_ms": 400}) for at in (2.5, 3.7)]
+    for h in holds:
+        h.start()
+    out = stream(s, 5.0, settle=0.6)
+    sent = truth.send_times_by_ft()
+    tail = out[1000:]
+    err = np.array([x.t_ns - sent[x.ft_sequence] for x in tail], float)
+    delay = np.array([x.t_recv_ns - sent[x.ft_sequence] for x in tail], float)
+    why = (f"error p1/p50/p99/max {np.percentile(err, (1, 50, 99, 100)) / 1e6} ms, receive "
+           f"delay max {delay.max() / 1e6:.1f} ms, fit {s.clock_stats()}")  # fmt: skip
+    assert len(tail) > 1200 and delay.max() > 300e6, why  # the holds happened
+    assert np.sqrt(np.mean(err**2)) < 0.5e6 and np.max(np.abs(err)) < 2e6, why
 
 
 def test_from_config_builds_a_working_sensor_from_the_default_section(rig):

@@ -239,8 +239,10 @@ def test_stop_now_is_bounded_while_a_write_is_blocked_on_a_controller_that_never
             hx.move({"X": 1.0})
 
         data = ctl.read_all(conn)  # the controller reads at last
-        if sys.platform == "linux":  # TIOCOUTQ is known there: which outcome is not chance
-            assert (latch.stop_error is None) == (unsent_bound is not None), latch.stop_error
+        if sys.platform == "linux" and unsent_bound is not None:  # TIOCOUTQ is known there:
+            assert latch.stop_error is None, latch.stop_error  # the bound kept room for #24
+        # without the bound, whether the full OS buffer has room for #24 is the kernel's (it
+        # did once on CI in a slow spell): either outcome is checked below
         if latch.stop_error is not None:  # not handed over: the clear error, and no 0x18
             e = latch.stop_error
             assert isinstance(e, StopNotDelivered) and isinstance(e, HexapodError), repr(e)

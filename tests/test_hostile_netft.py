@@ -15,10 +15,11 @@ import random
 import socket
 import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from drivers.ftsensor import Calibration, ForceSensor, FTSensorError, codec
@@ -178,7 +179,10 @@ def test_an_implausible_sequence_jump_from_the_box_is_a_fault_and_the_stream_goe
     assert bogus not in seen
     assert seen == list(range(1, len(seen) + 1))  # the real stream was never taken over
     c = s.counters
-    assert c["sequence_faults"] == 1 and c["duplicates"] == 0 and c["lost"] == 0
+    assert c["sequence_faults"] == 1 and c["lost"] == 0
+    # a start retried under load (no record within 0.1 s) restarts the box's rdt_sequence: the
+    # records the first start had sent come again, dropped as duplicates (seen once, above)
+    assert c["duplicates"] == 0 or mock.stats["starts"] > 1, (c, mock.stats["starts"])
     (f,) = s.faults
     assert f["kind"] == "sequence" and f["rdt_sequence"] == bogus and not f["stop"]
     assert ("ahead" if offset > 0 else "behind") in f["detail"]
@@ -346,6 +350,63 @@ def test_random_records_from_the_box_never_wedge_the_tracker(records, base):
             t += 2_000_000
         assert got[-20:] == [(base + k) & 0xFFFFFFFF for k in range(n_feed - 20, n_feed)]
         assert all(math.isfinite(v) for v in c.delivery.drain()[-1].wrench)
+    finally:
+        c.close()
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    values=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=3),
+    picks=st.lists(st.integers(0, 2), min_size=1, max_size=150),
+    walk=st.lists(st.integers(-(2**31), 2**31 - 1), max_size=150),
+)
+@example(  # found by a random search: raised LinAlgError in the receive thread before
+    values=[1139075617, 996647381],
+    picks=[1, 1, 1, 1, 1, 1, 0, 1, 0, 0, 1, 1, 1, 0, 1, 1, 1, 1, 1, 1, 1, 0, 1],
+    walk=[],
+)
+def test_any_ft_sequence_from_the_box_leaves_every_record_delivered_and_sanely_timed(
+    values, picks, walk
+):
+    """ft_sequence is the box's own counter, checked by nothing before the clock fit: a box
+    whose counter repeats a few values in any order (which made the fit raise LinAlgError in
+    the receive thread), then jumps by up to 2**31 a record, still has every record reach the
+    listeners (the force limit's), each timed within 10 s before its receive time and never
+    after it, with no warning raised."""
+    steps = [values[i % len(values)] for i in picks]
+    for w in walk:
+        steps.append((steps[-1] + w) & 0xFFFFFFFF)
+    c = RDTClient("127.0.0.1", 9, calibration=Calibration(1e6, 1e6), queue_size=32)
+    seen: list = []
+    c.delivery.listeners.append(seen.append)
+    try:
+        t = 10**9
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            for k, ft in enumerate(steps):
+                c.handle_datagram(codec.pack_record(k + 1, ft, 0, (k, 0, 0, 0, 0, 0)), t)
+                t += 2_000_000
+        assert [s.counts[0] for s in seen] == list(range(len(steps)))
+        assert all(-(10**10) <= s.t_ns - s.t_recv_ns <= 0 for s in seen)
+    finally:
+        c.close()
+
+
+def test_a_clock_fit_that_fails_keeps_no_record_from_the_listeners():
+    """Were the fit ever to raise, the record still reaches the force limit, timed by its
+    receive time, and the failure is counted (`clock_errors`)."""
+    c = RDTClient("127.0.0.1", 9, calibration=Calibration(1e6, 1e6), queue_size=32)
+    seen: list = []
+    c.delivery.listeners.append(seen.append)
+
+    def broken(counter, t_recv_ns):
+        raise np.linalg.LinAlgError("SVD did not converge in Linear Least Squares")
+
+    try:
+        c.clock.update = broken
+        c.handle_datagram(codec.pack_record(1, 5, 0, (7, 0, 0, 0, 0, 0)), 123_456_789)
+        assert [(s.counts[0], s.t_ns) for s in seen] == [(7, 123_456_789)]
+        assert c.counters["clock_errors"] == 1
     finally:
         c.close()
 

@@ -247,3 +247,42 @@ def test_random_streams_never_raise_stay_bounded_and_resync(pieces, cuts):
     assert out[-1].frame_index == 101  # back in sync: the last good frame is read
     assert sum(dec.rejects.values()) == dec.corrupted + dec.wrong_shape
     assert dec.frames == len(out)
+
+
+def _timed(frames, shape=(4, 4, 8)) -> tuple[list, StreamGrabber]:
+    peer = FakeOCT([encode_frame(i, td, volume(i, shape)) for i, td in frames])
+    g = StreamGrabber(peer.url, shape=shape)
+    try:
+        g.start()
+        vols = get_frames(g, len(frames), 10)
+    finally:
+        g.close()
+        peer.close()
+    return vols, g
+
+
+PERIOD = 16_666_667  # 60 Hz
+
+
+def test_crafted_device_times_are_clock_faults_and_every_frame_keeps_a_sane_time():
+    """Headers whose t_device_ns no clock gives (+-2**62, the int64 ends): counted, not fitted,
+    timed by the stream's clock; the frames after them keep the stream's times (before, one such
+    header restarted the fit on itself and every later frame's t_ns lay 292 years off)."""
+    bogus = {3: 1 << 62, 4: -(1 << 62), 5: (1 << 63) - 1, 6: -(1 << 63)}
+    vols, g = _timed([(i, bogus.get(i, i * PERIOD)) for i in range(10)])
+    assert [v.frame_index for v in vols] == list(range(10))
+    assert all(abs(v.t_ns - v.t_recv_ns) < 1_000_000_000 for v in vols), [
+        (v.frame_index, v.t_ns - v.t_recv_ns) for v in vols
+    ]
+    assert g.counters["clock_faults"] == 4 and g.counters["clock_resyncs"] == 0
+    assert any(k == "clock" and "frame_index 3" in d for _, k, d in g.events)
+
+
+def test_a_device_clock_that_was_set_is_followed_after_three_frames():
+    jump = 100_000_000_000  # the OCT computer's clock set 100 s ahead
+    frames = [(i, i * PERIOD + (jump if i >= 5 else 0)) for i in range(12)]
+    vols, g = _timed(frames)
+    assert [v.frame_index for v in vols] == list(range(12))
+    assert g.counters["clock_faults"] == 3 and g.counters["clock_resyncs"] == 1  # 5, 6, 7
+    assert all(abs(v.t_ns - v.t_recv_ns) < 1_000_000_000 for v in vols)
+    assert [v.t_device_ns for v in vols] == [td for _, td in frames]  # as the device sent them

@@ -232,9 +232,13 @@ def _session_config(tmp_path):
     conf.write_text(
         tomli_w.dumps(
             {
+                # the publisher holds what the bridge is behind on (at hwm 32 a slow spell
+                # of the machine dropped wrench messages once on a full run; drops are
+                # test_bus.py's subject, and the bridge counts them as gaps)
                 "bus": {
                     "endpoint": f"ipc://{tmp_path}/bus.sock",
                     "estimate_endpoint": f"ipc://{tmp_path}/est.sock",
+                    "hwm": 100_000,
                 },
                 "session": {"approach_height_mm": 0.3, "approach_speed": 1.0},
                 # 2 s watchdogs: on this shared test machine a busy core must not stop the

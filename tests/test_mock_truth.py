@@ -3,8 +3,6 @@ stack's beliefs by realistic errors, and the truth file records them as attribut
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
 
 import numpy as np
@@ -16,6 +14,7 @@ from recorder.transform import pi_rotation
 from rig.config import ConfigError, load
 from rig.settings_mock import TRUTH_KEYS
 from rig.testing import start_mock_rig
+from tests._oct_helpers import draining_client
 
 
 def test_the_default_truth_differs_from_the_stacks_beliefs_by_realistic_errors():
@@ -64,24 +63,8 @@ def test_each_volume_shows_the_world_one_latency_before_its_stamp(tmp_path):
     oct_ = OCTMock(rate_hz=60.0, shape=(8, 8, 64), surface_provider=provider, truth=truth,
                    latency_ns=4_000_000)  # fmt: skip
     oct_.start()
-    c = socket.create_connection(("127.0.0.1", oct_.port))
-    stop = threading.Event()
-
-    def drain() -> None:
-        c.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                if not c.recv(1 << 16):
-                    return
-            except TimeoutError:
-                continue
-
-    th = threading.Thread(target=drain, daemon=True)
-    th.start()
-    time.sleep(0.6)
-    stop.set()
-    th.join()
-    c.close()
+    with draining_client(oct_.port):
+        time.sleep(0.6)
     oct_.close()
     truth.close()
     t = open_truth(tmp_path / "t.h5")

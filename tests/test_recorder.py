@@ -286,19 +286,42 @@ def test_bad_input_names_the_field_and_leaves_the_file_consistent(path):
             assert {f[n].shape[0] for n in SCHEMA if n.startswith("force/")} == {1}
 
 
-def test_recorder_rejects_a_malformed_volume_with_an_error_event_and_keeps_recording(path):
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (vol(1, 20 * MS, shape=(8, 8, 32)), "oct/volume: shape (8, 8, 32)"),
+        # a u64 frame_index over int64 (a valid OCT header) was stored wrapped, as -2**63
+        (vol(2**64 - 1, 20 * MS), "oct/frame_index = 18446744073709551615"),
+    ],
+    ids=["shape", "frame-index-over-int64"],
+)
+def test_recorder_rejects_a_malformed_volume_with_an_error_event_and_keeps_recording(
+    path, bad, message
+):
     rec = Recorder(make_writer(path), wrench_period_ns=P).start()
     for k in range(50):
         rec.put_wrench(wr(k, k * P), tip=(0, 0, 0))
     rec.put_volume(vol(0, 10 * MS))
-    rec.put_volume(vol(1, 20 * MS, shape=(8, 8, 32)))
+    rec.put_volume(bad)
     rec.put_volume(vol(2, 30 * MS))
     counters = rec.close("complete")
     assert counters["volume"]["rejected"] == 1 and counters["volume"]["written"] == 2
     with open_experiment(path) as e:
         assert e["oct/frame_index"].tolist() == [0, 2]
         errors = [d for _, k, d in e.events if k == "error"]
-        assert len(errors) == 1 and "oct/volume: shape (8, 8, 32)" in errors[0]
+        assert len(errors) == 1 and message in errors[0]
+
+
+def test_an_integer_over_int64_is_refused_naming_field_value_and_limit(path):
+    """A u64 frame_index from the OCT stream (2**64 - 1 is a valid header) was stored wrapped,
+    as -2**63, with only a numpy warning."""
+    w = make_writer(path)
+    with pytest.raises(WriterError, match=r"oct/frame_index = 18446744073709551615: over the "
+                                          r"file's int64 maximum 9223372036854775807"):  # fmt: skip
+        w.append_volume(2**64 - 1, 1, 2, np.zeros(SHAPE, np.uint16))
+    with pytest.raises(WriterError, match="force/rdt_sequence"):
+        w.append_wrench(1, 2, 2**63, 4, 0, [1, 2, 3, 4, 5, 6], [0.0] * 6, [0.0] * 3)
+    w.close("complete")
 
 
 @pytest.fixture

@@ -63,8 +63,12 @@ def _truth_mid(truth, frame_index: np.ndarray) -> np.ndarray:
 def test_ten_second_session_has_600_volumes_and_5000_wrench_samples_without_drops(recorded):
     r, e = recorded["result"], recorded["exp"]
     assert r.status == "complete" and e.status == "complete"
-    assert 594 <= e.n_volumes <= 606
-    assert 4950 <= e.n_wrench <= 5050
+    # the 10 s experiment (its end is noticed up to a few hundred ms late on a loaded host), and in
+    # it every volume at 60 Hz and every wrench record at 500 Hz
+    span_s = {k: float(np.ptp(e[f"{k}/t_ns"])) / 1e9 for k in ("oct", "force")}
+    assert all(9.8 <= s <= 10.5 for s in span_s.values()), span_s
+    assert abs(e.n_volumes - (60 * span_s["oct"] + 1)) <= 2, (e.n_volumes, span_s)
+    assert abs(e.n_wrench - (500 * span_s["force"] + 1)) <= 10, (e.n_wrench, span_s)
     c = e.counters
     for stream in ("volume", "wrench", "pose"):
         assert c[stream]["dropped"] == 0, c
@@ -266,12 +270,18 @@ def test_rig_session_mock_runs_the_embedded_mock_rig_and_tears_it_down(tmp_path)
 
 def test_a_spline_session_publishes_volume_wrench_pose_and_event_on_the_bus(tmp_path):
     """Against the mock rig in its own process: in the session's interpreter its hexapod answered
-    POS? so late under a full suite's load once that only 5 poses were published in 2 s."""
+    POS? so late under a full suite's load once that only 5 poses were published in 2 s. The
+    publisher holds what this test's reader is behind on (at the default [bus] hwm of 32, a
+    slow spell of this process's ZeroMQ thread dropped 4 wrench messages once: drops and their
+    count are test_bus.py's subject)."""
     from rig import bus
 
     got: list = []
     mock_rig = ChildMockRig(tmp_path, shared=LIGHT_OCT)
-    with bus.Publisher("tcp://127.0.0.1:0") as pub, bus.Subscriber(pub.endpoint, hwm=100000) as sub:
+    with (
+        bus.Publisher("tcp://127.0.0.1:0", hwm=100_000) as pub,
+        bus.Subscriber(pub.endpoint, hwm=100_000) as sub,
+    ):
         bus.connect(pub, sub)
         stop = threading.Event()
 

@@ -13,6 +13,7 @@ from torch import nn
 from inference.checkpoint import load_checkpoint, load_state
 from inference.data import ForceDataset, Preprocessing, cache_path, kfold, load_experiment
 from inference.train import EMA, TrainConfig, load_model, predict, state_path, train
+from recorder import open_experiment
 from tests._model_data import write_experiment, write_experiments
 
 MODEL = "resnet2d-s"  # the cheapest model: single depth maps
@@ -102,7 +103,11 @@ def test_short_training_on_a_recorded_mock_session_learns_and_beats_constant_on_
     train_files = [folder / f"{n}.h5" for n in ckpt["train_experiments"]]
     train_y = ForceDataset(train_files, "depth1", 1).targets()
     held = ForceDataset([folder / f"{held_name}.h5"], "depth1", 1)
-    assert len(held) > 300  # ~6 s of valid labels at 60 Hz
+    with open_experiment(folder / f"{held_name}.h5") as e:
+        n_volumes = e.n_volumes  # ~360 in 6 s at 60 Hz; a loaded host's mock loses some
+    # most held-out volumes have a valid label (wrench datagrams a starved receiver lost leave
+    # gaps, whose labels are invalid), and 2 s of them at least to judge on
+    assert len(held) >= 0.8 * n_volumes and len(held) > 120, (len(held), n_volumes)
     y, yhat = predict(model, held)
     constant = float(np.mean(np.abs(y - train_y.mean())))
     mae = float(np.mean(np.abs(yhat - y)))

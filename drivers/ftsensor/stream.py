@@ -19,6 +19,11 @@ from drivers.timing import ClockFit
 
 from .codec import STATUS_ERROR, STATUS_LATCHED, STATUS_SATURATION
 
+# a fitted time further from its receive time than these is no send time (a fit a few ms
+# ahead is only a poor one: a buffered box's first datagrams, before the rate is learned)
+MAX_RECORD_AGE_NS = 10_000_000_000
+MAX_RECORD_AHEAD_NS = 1_000_000_000
+
 # the Net F/T's own counters, beside the common ones (drivers.source.COMMON_COUNTERS)
 NETFT_COUNTERS = (
     "saturated",
@@ -27,6 +32,7 @@ NETFT_COUNTERS = (
     "sequence_faults",
     "fault_stops",
     "resyncs",
+    "clock_errors",
 )
 
 
@@ -294,7 +300,15 @@ class Delivery(StreamSource):
         """Hand on one accepted record (receive thread)."""
         if self.stalled:
             self._end_stall(t_recv_ns)
-        t_ns = self.clock.update(ft_seq, t_recv_ns)
+        try:
+            t_ns = self.clock.update(ft_seq, t_recv_ns)
+            if not t_recv_ns - MAX_RECORD_AGE_NS <= t_ns <= t_recv_ns + MAX_RECORD_AHEAD_NS:
+                raise ValueError(f"fitted time {t_ns} for a record received at {t_recv_ns}")
+            t_ns = min(t_ns, t_recv_ns)  # sent after it was received: never closer to the truth
+        except Exception:  # noqa: BLE001 - the fit only dates records: it never keeps one from
+            self.n["clock_errors"] += 1  # the force limit; counted, and the fit starts over
+            self.clock.reset()
+            t_ns = t_recv_ns
         s = WrenchSample(t_ns, t_recv_ns, rdt_seq, ft_seq, status, counts, wrench)
         self.last_t_recv_ns = t_recv_ns
         self.last_ft_sequence = ft_seq

@@ -40,13 +40,13 @@ from urllib.parse import urlparse
 
 from drivers.oct.grabber import FrameGrabber, OCTConnectionError, OCTError, Volume
 from drivers.oct.protocol import Decoder
-from drivers.timing import SendTimeFit
+from drivers.timing import DeviceTimeCheck, SendTimeFit
 
 RECV_BYTES = 1 << 20
 
 
 # the stream's own counters, beside the grabbers' (drivers.oct.grabber)
-STREAM_COUNTERS = ("bytes", "wrong_shape", "late")
+STREAM_COUNTERS = ("bytes", "wrong_shape", "late", "clock_faults", "clock_resyncs")
 
 
 def parse_tcp_url(url: str) -> tuple[str, int]:
@@ -82,6 +82,7 @@ class StreamGrabber(FrameGrabber):
         self.reconnect_backoff_s = float(reconnect_backoff_s)
         self.reconnect_max_s = float(reconnect_max_s)
         self.clock = SendTimeFit(self._gate_ns())
+        self.device_time = DeviceTimeCheck(1e9 / self.rate_hz)  # before the fit (_frame)
         # bounded by the configured volume: a header of another shape (or a larger claimed
         # payload) is rejected before its payload is read, never buffered
         self._decoder = Decoder(shape=self.shape, dtype=self.dtype)
@@ -194,11 +195,31 @@ class StreamGrabber(FrameGrabber):
             return
         if self._track_index(f.frame_index):
             self.clock.reset()  # a restarted device: its clock starts over
-        t_end = self.clock.update(f.t_device_ns, t_recv)
+            self.device_time.reset()
+        t_device, fault, resync = self.device_time.check(f.frame_index, f.t_device_ns)
+        if fault:
+            self.n["clock_faults"] += 1
+            self._event("clock", self._clock_fault(f, t_device, resync))
+        if not fault or resync:
+            if resync:
+                self.n["clock_resyncs"] += 1
+                self.clock.reset()
+            t_end = self.clock.update(t_device, t_recv)
+        else:  # not fitted: a device time no clock gives would bend the line for every frame
+            t_end = min(self.clock.predict(t_device), t_recv) if t_device is not None else t_recv
         self.n["late"] = self.clock.late
         half = self.clock.rate * 0.5e9 / self.rate_hz
         t_mid = int(t_end - half) + self.latency_offset_ns
         self._deliver(Volume(f.frame_index, f.t_device_ns, t_recv, t_mid, f.data))
+
+    def _clock_fault(self, f, t_device: int | None, resync: bool) -> str:
+        head = f"frame_index {f.frame_index}: t_device_ns {f.t_device_ns}"
+        if resync:
+            return f"{head}: the device's clock was set, followed (the fit restarted)"
+        if t_device is None:
+            return f"{head} after a frame_index jump: timed by its receive time"
+        off = (f.t_device_ns - t_device) / 1e9
+        return f"{head} is {off:+.3g} s off the stream's clock: timed by the stream's clock"
 
     def _lost(self, why: str) -> None:
         partial = self._decoder.buffered

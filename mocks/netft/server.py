@@ -11,8 +11,10 @@ every record the device sent, including those the link then loses or corrupts.
 Faults (constructor keywords or set_faults(), thread-safe): loss, reorder, duplicate (rates per
 datagram), jitter_ns (extra uniform delay in [0, 2*jitter_ns]), corrupt (rate: the datagram is
 truncated so it is no longer a whole number of records), stall_ms (the box stops output for that
-long from now; its ticks are not sent and take no rdt_sequence), rdt_jump (the box's rdt_sequence
-jumps by that many from the next record on, as a box with a corrupted or restarted counter would).
+long from now; its ticks are not sent and take no rdt_sequence), hold_ms (the link holds every
+datagram for that long from now and then delivers them in one burst, as a receiver that stalls
+sees them: the box's timing is unchanged), rdt_jump (the box's rdt_sequence jumps by that many
+from the next record on, as a box with a corrupted or restarted counter would).
 `stats` counts what it did.
 
 Hostile-network and broken-box knobs for the driver's tests: `inject(records)` sends extra records
@@ -25,12 +27,10 @@ calibration: XML tags of /netftapi2.xml (`{"cfgcpf": "nan"}`) and CalInfo fields
 from __future__ import annotations
 
 import heapq
-import http.server
 import math
 import random
 import select
 import socket
-import socketserver
 import threading
 import time
 from collections.abc import Callable
@@ -39,10 +39,11 @@ import numpy as np
 
 from drivers.ftsensor import codec
 from mocks.clock import DeviceClock
+from mocks.netft.services import HTTPHandler, HTTPServer, TCPHandler, TCPServer
 
 FORCE_RANGE_N = 36.0  # Nano43 SI-36-0.5
 TORQUE_RANGE_NM = 0.5
-FAULTS = ("loss", "reorder", "duplicate", "jitter_ns", "corrupt", "stall_ms", "rdt_jump")
+FAULTS = ("loss", "reorder", "duplicate", "jitter_ns", "corrupt", "stall_ms", "hold_ms", "rdt_jump")
 
 
 def default_wrench(t_ns: int) -> np.ndarray:
@@ -97,12 +98,15 @@ class NetFTMock:
         if device_bias is None:
             device_bias = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 0.5e-3, 3)])
         self.device_bias = np.asarray(device_bias, float)
+        self._bias_f = tuple(self.device_bias.tolist())
         self._rng = rng
         self._frng = random.Random(seed + 1)
-        self._noise = np.empty((0, 6))
+        self._noise: list[tuple] = []
         self._noise_i = 0
         self._to_counts = np.array([self.cpf] * 3 + [self.cpt] * 3)
         self._range = np.array([FORCE_RANGE_N] * 3 + [TORQUE_RANGE_NM] * 3)
+        self._range_f = tuple(self._range.tolist())
+        self._to_counts_f = tuple(self._to_counts.tolist())
         self.scale_factors = tuple(
             int(math.ceil(r * c * 1.5 / 32767))
             for r, c in zip(self._range, self._to_counts, strict=True)
@@ -111,10 +115,12 @@ class NetFTMock:
         self._lock = threading.Lock()
         self._faults = dict.fromkeys(FAULTS, 0)
         self._stall_until = 0
+        self._hold_until = 0
         self._rdt_jump = 0
         self._inject: list[bytes] = []
         self.set_faults(**faults)
         self._tare = np.zeros(6, dtype=np.int64)
+        self._tare_i = (0,) * 6  # the same, as Python ints for reading()
         self._latched = False
         self._stream: dict | None = None  # {"addr", "mode", "left", "rdt"}
         self._batch: list = []
@@ -164,9 +170,13 @@ class NetFTMock:
             raise ValueError(f"faults {sorted(unknown)}: not one of {FAULTS}")
         with self._lock:
             for k, v in faults.items():
-                if k == "stall_ms":
+                if k in ("stall_ms", "hold_ms"):
                     if v:
-                        self._stall_until = time.monotonic_ns() + int(v * 1e6)
+                        until = time.monotonic_ns() + int(v * 1e6)
+                        if k == "stall_ms":
+                            self._stall_until = until
+                        else:
+                            self._hold_until = until
                     continue
                 if k == "rdt_jump":
                     self._rdt_jump += int(v)
@@ -190,33 +200,45 @@ class NetFTMock:
         """Host time of internal sample k (device clock ticks at rate_hz of its own time)."""
         return self.t0_ns + int(round(k * self._period_ns))
 
-    def _noise_row(self) -> np.ndarray:
+    def _noise_row(self) -> tuple:
         if self._noise_i >= len(self._noise):
             sigma = np.array([self.noise_n] * 3 + [self.noise_n * 0.01] * 3)
-            self._noise = self._rng.standard_normal((4096, 6)) * sigma
+            self._noise = [
+                tuple(r) for r in (self._rng.standard_normal((4096, 6)) * sigma).tolist()
+            ]
             self._noise_i = 0
         row = self._noise[self._noise_i]
         self._noise_i += 1
         return row
 
     def reading(self, k: int):
-        """(ft_sequence, status, counts tuple, true wrench) of internal sample k."""
+        """(ft_sequence, status, counts tuple, true wrench) of internal sample k. In Python
+        floats, 500 times a second (numpy's per-call cost on 6-vectors was most of it); Python's
+        round() rounds half to even, as np.rint did."""
         t = self.tick_ns(k)
         true = np.asarray(self.provider(t), float)
-        v = true + self.device_bias + self._noise_row()
+        rng = self._range_f
+        v = [
+            a + b + c
+            for a, b, c in zip(true.tolist(), self._bias_f, self._noise_row(), strict=True)
+        ]
         status = 0
-        over = np.abs(v) > self._range
-        if over.any():
+        if any(x > r or x < -r for x, r in zip(v, rng, strict=True)):
             status |= codec.STATUS_ERROR | codec.STATUS_SATURATION
-            v = np.clip(v, -self._range, self._range)
-        raw = np.rint(v * self._to_counts).astype(np.int64)
+            v = [min(max(x, -r), r) for x, r in zip(v, rng, strict=True)]
+        raw = [round(x * c) for x, c in zip(v, self._to_counts_f, strict=True)]
         with self._lock:
-            if self.threshold_n is not None and np.abs(v[:3]).max() > self.threshold_n:
+            if (
+                self.threshold_n is not None
+                and max(abs(v[0]), abs(v[1]), abs(v[2])) > self.threshold_n
+            ):
                 self._latched = True
             if self._latched:
                 status |= codec.STATUS_ERROR | codec.STATUS_LATCHED
-            counts = raw - self._tare
-        counts = tuple(int(c) for c in np.clip(counts, -(1 << 31), (1 << 31) - 1))
+            tare = self._tare_i
+        counts = tuple(
+            min(max(c - z, -(1 << 31)), (1 << 31) - 1) for c, z in zip(raw, tare, strict=True)
+        )
         return (self.ft_sequence_start + k) & 0xFFFFFFFF, status, counts, true
 
     def current_k(self, now_ns: int | None = None) -> int:
@@ -231,6 +253,7 @@ class NetFTMock:
         v = np.clip(v, -self._range, self._range)
         with self._lock:
             self._tare = np.rint(v * self._to_counts).astype(np.int64)
+            self._tare_i = tuple(int(c) for c in self._tare)
             self.stats["biases"] += 1
 
     def clear_latch(self) -> None:
@@ -248,10 +271,10 @@ class NetFTMock:
         self._udp.bind((self.host, self.ports["udp"]))
         self._udp.setblocking(False)
         ready = {"udp": f"{self.host}:{self._udp.getsockname()[1]}"}
-        self._tcp = _TCPServer((self.host, self.ports["tcp"]), _TCPHandler)
+        self._tcp = TCPServer((self.host, self.ports["tcp"]), TCPHandler)
         self._tcp.mock = self
         ready["tcp"] = f"{self.host}:{self._tcp.server_address[1]}"
-        self._http = _HTTPServer((self.host, self.ports["http"]), _HTTPHandler)
+        self._http = HTTPServer((self.host, self.ports["http"]), HTTPHandler)
         self._http.mock = self
         ready["http"] = f"{self.host}:{self._http.server_address[1]}"
         self._spawn(self._udp_loop, "netft-mock-udp")
@@ -448,7 +471,7 @@ class NetFTMock:
         self._queue(*item)
 
     def _queue(self, send_at: int, addr, payload: bytes) -> None:
-        send_at = max(send_at, self._last_send_at)  # the link is FIFO
+        send_at = max(send_at, self._last_send_at, self._hold_until)  # the link is FIFO
         self._last_send_at = send_at
         self._link_n += 1
         heapq.heappush(self._link, (send_at, self._link_n, addr, payload))
@@ -463,107 +486,9 @@ class NetFTMock:
             except OSError:
                 self.stats["dropped_datagrams"] += 1
 
-    # --- calibration answers ---------------------------------------------------------------
+    # --- calibration answers (the TCP and HTTP services: mocks.netft.services) --------------
 
     def calinfo(self) -> codec.CalInfo:
         info = codec.CalInfo(2, 3, int(self.cpf), int(self.cpt), self.scale_factors)
         served = {k: v for k, v in self.served_calibration.items() if k in codec.CalInfo._fields}
         return info._replace(**served)
-
-    def netftapi2_xml(self) -> str:
-        mr = ";".join(f"{r:g}" for r in self._range)
-        served = self.served_calibration
-        cpf = served.get("cfgcpf", f"{self.cpf:.0f}")
-        cpt = served.get("cfgcpt", f"{self.cpt:.0f}")
-        return (
-            '<?xml version="1.0" encoding="utf-8"?>\n<netft>'
-            "<setcfgsel>0</setcfgsel>"
-            f"<cfgcpf>{cpf}</cfgcpf><cfgcpt>{cpt}</cfgcpt>"
-            "<cfgfu>2</cfgfu><cfgtu>3</cfgtu><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu>"
-            f"<cfgmr>{mr}</cfgmr>"
-            f"<comrdte>1</comrdte><comrdtrate>{self.rate_hz:g}</comrdtrate>"
-            f"<comrdtbsiz>{self.buffer_size}</comrdtbsiz><comrdtmsyn>0</comrdtmsyn>"
-            f"<runrate>{self.rate_hz:g}</runrate><runstat>0</runstat>"
-            "<setuserfilter>0</setuserfilter><setmce>0</setmce>"
-            "</netft>\n"
-        )
-
-    def netftcalapi_xml(self) -> str:
-        return (
-            '<?xml version="1.0" encoding="utf-8"?>\n<netftCalibration>'
-            "<calsn>FT-MOCK-0001</calsn><calpn>SI-36-0.5</calpn>"
-            f"<calcpf>{self.cpf:.0f}</calcpf><calcpt>{self.cpt:.0f}</calcpt>"
-            "<calfu>2</calfu><caltu>3</caltu>"
-            "</netftCalibration>\n"
-        )
-
-
-class _TCPServer(socketserver.ThreadingTCPServer):
-    daemon_threads = True
-    allow_reuse_address = True
-    block_on_close = False
-
-
-class _TCPHandler(socketserver.BaseRequestHandler):
-    """TCP 49151: 20-byte commands; READCALINFO and READFT are answered."""
-
-    def handle(self) -> None:
-        mock: NetFTMock = self.server.mock
-        sock = self.request
-        sock.settimeout(5.0)
-        buf = b""
-        while not mock._closing.is_set():
-            try:
-                chunk = sock.recv(64)
-            except OSError:
-                return
-            if not chunk:
-                return
-            buf += chunk
-            while len(buf) >= codec.TCP_COMMAND_SIZE:
-                cmd, buf = buf[: codec.TCP_COMMAND_SIZE], buf[codec.TCP_COMMAND_SIZE :]
-                mock.stats["tcp_requests"] += 1
-                code = cmd[0]
-                if code == codec.TCP_READCALINFO:
-                    sock.sendall(codec.pack_calinfo(mock.calinfo()))
-                elif code == codec.TCP_READFT:
-                    sys_cmd = int.from_bytes(cmd[18:20], "big")
-                    if sys_cmd & 1:
-                        mock.bias_now()
-                    if sys_cmd & 2:
-                        mock.clear_latch()
-                    _, status, counts, _ = mock.reading(mock.current_k())
-                    c16 = [
-                        max(-32768, min(32767, round(c / s)))
-                        for c, s in zip(counts, mock.scale_factors, strict=True)
-                    ]
-                    sock.sendall(codec.READFT_ANSWER.pack(codec.HEADER, status >> 16, *c16))
-                else:
-                    mock.stats["malformed_requests"] += 1
-
-
-class _HTTPServer(http.server.ThreadingHTTPServer):
-    daemon_threads = True
-    block_on_close = False
-
-
-class _HTTPHandler(http.server.BaseHTTPRequestHandler):
-    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
-        mock: NetFTMock = self.server.mock
-        mock.stats["http_requests"] += 1
-        path = self.path.split("?", 1)[0]
-        if path == "/netftapi2.xml":
-            body = mock.netftapi2_xml().encode()
-        elif path == "/netftcalapi.xml":
-            body = mock.netftcalapi_xml().encode()
-        else:
-            self.send_error(404)
-            return
-        self.send_response(200)
-        self.send_header("Content-Type", "text/xml")
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def log_message(self, *args) -> None:
-        pass

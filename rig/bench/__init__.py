@@ -17,11 +17,12 @@ import sys
 from pathlib import Path
 
 NAMES = ["hexapod", "ftsensor", "oct", "recorder", "stop", "models", "serve", "session"]
+DEVICE_ONLY = ["cuda"]  # need a GPU: named on their own, never part of `all`
 DOC = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", choices=NAMES + ["all"])
+    parser.add_argument("name", choices=NAMES + DEVICE_ONLY + ["all"])
     parser.add_argument("--write", action="store_true", help="update docs/benchmarks.md")
     parser.add_argument("--doc", type=Path, default=DOC, help="the Markdown file to update")
     parser.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark")

@@ -6,7 +6,8 @@
    a consumer drains every 50 ms like the recorder, and a rate passes when every record sent was
    received once, in order, with no overflow.
 3. The de-jitter residual against the mock's send times at 500 Hz with 1 ms jitter and 100 ppm
-   drift, next to the raw receive-time scatter.
+   drift, next to the raw receive-time scatter; and again with the link holding the datagrams
+   for 400 ms every 2 s (a receiver that stalls: each hold arrives in one burst).
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ def _cost(n: int) -> list[str]:
     return rows
 
 
-def _hold(rate: float, duration: float) -> dict:
+def _held_rate(rate: float, duration: float) -> dict:
     from drivers.ftsensor import ForceSensor
     from mocks.netft import NetFTMock
 
@@ -135,7 +136,9 @@ def _hold(rate: float, duration: float) -> dict:
     }
 
 
-def _dejitter(duration: float) -> dict:
+def _dejitter(duration: float, hold_ms: float = 0.0) -> dict:
+    import threading
+
     from drivers.ftsensor import ForceSensor
     from mocks.clock import DeviceClock
     from mocks.netft import NetFTMock
@@ -147,8 +150,12 @@ def _dejitter(duration: float) -> dict:
     host, port = ready["udp"].rsplit(":", 1)
     sensor = ForceSensor(host=host, udp_port=int(port), calibration_source="config")
     out = []
+    holds = [threading.Timer(at, mock.set_faults, kwargs={"hold_ms": hold_ms})
+             for at in np.arange(2.5, duration - 0.5, 2.0)] if hold_ms else []  # fmt: skip
     try:
         sensor.start()
+        for h in holds:
+            h.start()
         end = time.monotonic() + duration
         while time.monotonic() < end:
             time.sleep(0.05)
@@ -158,6 +165,8 @@ def _dejitter(duration: float) -> dict:
         out.extend(sensor.drain())
         stats = sensor.clock_stats()
     finally:
+        for h in holds:
+            h.cancel()
         sensor.close()
         mock.close()
     tail = out[1024:]
@@ -171,6 +180,8 @@ def _dejitter(duration: float) -> dict:
         "max_us": float(np.abs(err).max() / 1e3),
         "raw_rms_us": float(np.sqrt(np.mean((raw - raw.mean()) ** 2)) / 1e3),
         "raw_mean_us": float(raw.mean() / 1e3),
+        "raw_max_ms": float(raw.max() / 1e6),
+        "held": stats.get("held", 0),
         "rate_ppm": (2e6 / stats["rate_ns_per_count"] - 1) * 1e6,
         "fit_residual_us": stats["residual_rms_ns"] / 1e3,
     }
@@ -188,7 +199,7 @@ def run(args: argparse.Namespace) -> str:
     ]
     best = None
     for rate in rates:
-        r = _hold(rate, args.duration)
+        r = _held_rate(rate, args.duration)
         lines.append(
             f"| {rate:g} | {r['sent']} | {r['received']} | {r['lost']} | {r['overflow']} "
             f"| {r['achieved']:.1f} | {r['late_ticks']} | {r['max_gap_ms']:.2f} "
@@ -212,5 +223,19 @@ def run(args: argparse.Namespace) -> str:
         "",
         f"Fitted drift {d['rate_ppm']:+.1f} ppm (true +100), fit residual RMS "
         f"{d['fit_residual_us']:.1f} µs; one sample period is 2000 µs.",
+        "",
+    ]
+    h = _dejitter(args.jitter_duration, hold_ms=400.0)
+    lines += [
+        f"### De-jitter through receive stalls: the same, the link holding the datagrams 400 ms "
+        f"every 2 s ({h['n']} records after the first 1024)",
+        "",
+        "| | RMS µs | mean µs | p99 abs µs | max abs µs |",
+        "|---|---|---|---|---|",
+        f"| de-jittered t_ns − send time | {h['rms_us']:.1f} | {h['mean_us']:.1f} "
+        f"| {h['p99_us']:.1f} | {h['max_us']:.1f} |",
+        "",
+        f"Largest receive delay {h['raw_max_ms']:.1f} ms (the holds); fitted drift "
+        f"{h['rate_ppm']:+.1f} ppm; refits that held the long-term rate: {h['held']}.",
     ]
     return "\n".join(lines)

@@ -36,8 +36,8 @@ def stat_of(path: Path) -> tuple[str, int, int] | None:
 
 
 def role_of(pid: int) -> str:
-    """`rig <command>` of a Python process started as `python -m rig.cli <command>`, else its
-    executable's name."""
+    """`rig <command>` of a Python process started as `python -m rig.cli <command>`, the mock
+    rig's render process by its module, else its executable's name."""
     try:
         argv = (PROC / str(pid) / "cmdline").read_bytes().split(b"\0")
     except OSError:
@@ -47,6 +47,8 @@ def role_of(pid: int) -> str:
         i = args.index("rig.cli")
         if i + 1 < len(args):
             return f"rig {args[i + 1]}"
+    if "mocks.oct.render_worker" in args:
+        return "rig mock: oct render"  # the OCT mock's render process (mocks.oct.render_process)
     return Path(args[0]).name if args else "?"
 
 

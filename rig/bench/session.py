@@ -13,7 +13,10 @@ subscriber on the estimator's endpoint gives each estimate's compute time.
 In one run: a session without the estimator, one with it, `rig serve` alone (the same child,
 volumes published here at the OCT rate) and this CPU's matmul peak (bf16 with AMX, else
 fp32) with the estimator's FLOPs. `--sessions N` adds a soak: N back-to-back sessions with the estimator, each of
-`--soak-duration` s, counting every status other than `complete` (a false trip on the mock).
+`--soak-duration` s: a `stopped: force limit` is a real stop (the plan pressed past the limit),
+every other status than `complete` a false trip (nothing on the mock was wrong). The sessions
+plan to BENCH_DEPTH_MAX_MM unless the given config sets `[session] depth_max_mm`: the default
+3 mm reaches the default 1.5 N limit on the mock material, and a real stop measures nothing.
 Without --estimate, a random-init checkpoint of `--model` is written (weights do not change the
 speed).
 """
@@ -100,14 +103,19 @@ def random_checkpoint(model: str, path: Path) -> Path:
     return path
 
 
+BENCH_DEPTH_MAX_MM = 2.0  # the default plans' 3 mm reach the 1.5 N force limit on the mock
+
+
 def session_config(path: Path, user: Path | None, estimate_port: int) -> Path:
     """The user's config (if any) with the bus on loopback: the session's on an ephemeral port,
-    the estimates on `estimate_port` (the benchmark listens there too)."""
+    the estimates on `estimate_port` (the benchmark listens there too); plans to
+    BENCH_DEPTH_MAX_MM unless it sets its own depth."""
     import tomllib
 
     import tomli_w
 
     cfg = tomllib.loads(user.read_text()) if user else {}
+    cfg.setdefault("session", {}).setdefault("depth_max_mm", BENCH_DEPTH_MAX_MM)
     cfg.setdefault("bus", {}).update(
         endpoint="tcp://127.0.0.1:0", estimate_endpoint=f"tcp://127.0.0.1:{estimate_port}"
     )
@@ -149,10 +157,16 @@ def _env(names_dir: Path) -> dict:
 
 
 def run_one(
-    ctx: dict, sid: str, duration: float, estimate: Path | None, core_layout_mode: str | None = None
+    ctx: dict,
+    sid: str,
+    duration: float,
+    estimate: Path | None,
+    core_layout_mode: str | None = None,
+    extra: tuple = (),
 ) -> dict:
     """One `rig session --mock` in its own process: its measurements (see the module doc);
-    `core_layout_mode`: its `[serve] core_layout`, else the benchmark's config's."""
+    `core_layout_mode`: its `[serve] core_layout`, else the benchmark's config's; `extra`: more
+    options of the command (`--estimate-device cuda`)."""
     out, cfg_path = ctx["out"], ctx["config_path"]
     if core_layout_mode is not None:
         cfg_path = with_core_layout(
@@ -164,6 +178,7 @@ def run_one(
            "--truth", str(truth), "--session-id", sid, "--quiet", "--seed", str(ctx["seed"])]  # fmt: skip
     if estimate is not None:
         cmd += ["--estimate", str(estimate)]
+    cmd += list(extra)
     listener = EstimateListener(ctx["estimate_endpoint"]) if estimate is not None else None
     log = out / f"{sid}.log"
     exp = out / "runs" / sid / "exp-000.h5"
@@ -341,7 +356,8 @@ def _run(args: argparse.Namespace, out: Path, ctx: dict) -> str:
     return report(args, ctx, ckpt, results, alone, earlier, soak, peak, load0)
 
 
-def _session_rows(results: list[dict], limits: dict) -> list[str]:
+def session_rows(results: list[dict], limits: dict) -> list[str]:
+    """The table of sessions' statuses, estimates, latency, watchdog margins and sync."""
     lines = [
         "| session | status | volumes | estimated | latency p50 / p99 / max (ms) | "
         f"wrench gap max (ms, limit {limits['wrench']:.0f}) | "
@@ -397,7 +413,7 @@ def report(args, ctx, ckpt, results, alone, earlier, soak, peak, load0) -> str:
         "between accepted records' receive times in the file, against the stale limit "
         "([safety] `*_stale_periods` x period); sync: recorded times against the truth file.",
         "",
-        *_session_rows(results, limits),
+        *session_rows(results, limits),
         "",
         "CPU over the recorded experiment (100 % = one core; threads named after their Python "
         "names, `main` the main thread, `python` unnamed native threads such as torch's pool):",
@@ -450,7 +466,12 @@ def _budgets(results, alone, peak) -> list[str]:
         p99, p99_alone = pct(lat, 99), pct(alone["heard"]["latency_ms"], 99)
         sync = max(withe["volume_sync_rms_ms"], withe["wrench_sync_rms_ms"])
         out += [
-            f"- session `{withe['status']}` (no false trip): {_ok(withe['status'] == 'complete')}",
+            f"- session `{withe['status']}` (no false trip): {_ok(withe['status'] == 'complete')}"
+            + (
+                " (a real stop: the plan pressed past the force limit)"
+                if withe["status"] == FORCE_STOP
+                else ""
+            ),  # fmt: skip
             f"- volumes estimated >= 99 %: {_ok(share >= 0.99)} ({100 * share:.1f} %)",
             f"- in-session p99 <= 16.7 ms: {_ok(p99 <= 16.7)} ({p99:.2f} ms)",
             f"- in-session p99 <= 1.5 x serve-alone p99: {_ok(p99 <= 1.5 * p99_alone)} "
@@ -483,8 +504,12 @@ def _budgets(results, alone, peak) -> list[str]:
     return [*out, ""]
 
 
+FORCE_STOP = "stopped: force limit"
+
+
 def _soak(soak: list[dict], args, limits) -> list[str]:
-    trips = [r for r in soak if r.get("status") != "complete"]
+    trips = [r for r in soak if r.get("status") not in ("complete", FORCE_STOP)]
+    real = [r for r in soak if r.get("status") == FORCE_STOP]
     gaps = np.concatenate([r["wrench_gaps_ms"] for r in soak if "wrench_gaps_ms" in r] or [[]])
     worst = max(
         (
@@ -497,7 +522,8 @@ def _soak(soak: list[dict], args, limits) -> list[str]:
     )
     out = [
         f"Soak: {len(soak)} back-to-back sessions of {args.soak_duration:g} s with the "
-        f"estimator: **{len(soak) - len(trips)} complete, {len(trips)} false trips**"
+        f"estimator: **{len(soak) - len(trips) - len(real)} complete, {len(trips)} false "
+        f"trips, {len(real)} real stops (force limit)**"
         + (" (" + "; ".join(f"{r['sid']}: {r.get('status')}" for r in trips) + ")" if trips else "")
         + ".",
         "",

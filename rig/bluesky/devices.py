@@ -97,6 +97,7 @@ class _Motion:
 
     async def move(self, target: Mapping[str, float] | Sequence[float], timeout: float | None):
         axes = as_axes(target)
+        self._stopped = None  # from here, before any await: a stop while preparing is kept
         self.check(axes)
         hx = self.hexapod
         start = await self.pose()
@@ -107,8 +108,11 @@ class _Motion:
         v = await asyncio.to_thread(hx.driver.velocity)
         if timeout is None:
             timeout = float(np.abs(goal - start).max()) / max(v, 1e-6) * 2.0 + 5.0
-        self._stopped = None
         self.rt.check_latch("move")  # again, just before the MOV
+        if self._stopped is not None:  # stopped while it read the pose: no MOV at all
+            if self._stopped:
+                return
+            raise MoveStopped(f"move to {axes} stopped before its MOV (#24 sent)")
         await asyncio.to_thread(hx.move, axes)
         deadline = time.monotonic() + timeout
         try:
@@ -116,7 +120,8 @@ class _Motion:
                 if self.rt.latch.is_set():  # the MOV may have raced the trip's #24: once more
                     await asyncio.to_thread(self.rt.stop_again)
                     self.rt.check_latch("move")
-                if self._stopped is not None:
+                if self._stopped is not None:  # and may have raced the stop's #24: once more
+                    await asyncio.to_thread(self.rt.stop_again)
                     if self._stopped:
                         return
                     raise MoveStopped(f"move to {axes} stopped (#24 sent)")
