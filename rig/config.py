@@ -9,6 +9,9 @@ at once, each with the key, the value and the rule, so a bad file never reaches 
     config error: rig.toml: hexapod.url = 'tcp://': must be tcp://HOST:PORT or ... (no host, no port)
 
 Addresses are parsed completely (rig/rules.py), the way the drivers and the bus will read them.
+The file itself is bounded before it is parsed: only a regular file (never a FIFO or a device,
+which would block or never end) of at most MAX_CONFIG_BYTES, and nesting too deep to parse is a
+ConfigError naming the file like any other.
 A ConfigError carries `exit_code = 2`: `rig` prints it (one line per error) and exits 2 (see
 rig/cli.py).
 
@@ -21,6 +24,9 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+import stat
+import sys
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -346,6 +352,68 @@ def from_dict(user: Mapping[str, Any], base: dict | None = None) -> Config:
     return Config(**{name: SECTIONS[name](**merged[name]) for name in SECTIONS})
 
 
+# A rig.toml is a few kB (the documented default with every key is ~23 kB); anything past this
+# is not a configuration, and reading it whole (a huge file, /dev/zero) would only exhaust memory.
+MAX_CONFIG_BYTES = 1 << 20
+
+_NOT_REGULAR = (
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _not_regular(mode: int) -> str | None:
+    """Why a file of this st_mode is not a config to read (None: a regular file)."""
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a directory, not a TOML file"
+    kind = next((name for test, name in _NOT_REGULAR if test(mode)), "not a regular file")
+    return (
+        f"is {kind}, not a regular file: a config must be a regular TOML file of at most "
+        f"{MAX_CONFIG_BYTES} bytes"
+    )
+
+
+def _too_big(n: int, exact: bool) -> str:
+    size = f"{n} bytes" if exact else f"more than {MAX_CONFIG_BYTES} bytes"
+    return (
+        f"is {size}: a config file may be at most {MAX_CONFIG_BYTES} bytes "
+        f"({_size(MAX_CONFIG_BYTES)})"
+    )
+
+
+def _read_bounded(p: Path, refuse) -> bytes:
+    """The bytes of a regular file of at most MAX_CONFIG_BYTES; ConfigError for anything else.
+
+    Checked by stat before opening, so a FIFO or a device is never opened for a blocking read,
+    and opened with O_NONBLOCK (a FIFO swapped in after the stat does not block the open either)
+    then checked again on the open descriptor; the size is bounded while reading too, since a
+    file can grow after its stat (or, like /proc files, report 0 bytes).
+    """
+    why = _not_regular(os.stat(p).st_mode)
+    if why is not None:
+        raise refuse(why)
+    fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        st = os.fstat(fd)
+        why = _not_regular(st.st_mode)
+        if why is not None:
+            raise refuse(why)
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise refuse(_too_big(st.st_size, exact=True))
+        chunks, held = [], 0
+        while held <= MAX_CONFIG_BYTES:
+            chunk = f.read(min(1 << 16, MAX_CONFIG_BYTES + 1 - held))
+            if not chunk:
+                return b"".join(chunks)
+            chunks.append(chunk)
+            held += len(chunk)
+    raise refuse(_too_big(held, exact=False))
+
+
 def read_file(path: str | Path) -> dict:
     """A user TOML file as a dict; a file that cannot be read or parsed is a ConfigError."""
     p = Path(path)
@@ -354,7 +422,7 @@ def read_file(path: str | Path) -> dict:
         return ConfigError("--config", str(p), rule)
 
     try:
-        data = p.read_bytes()
+        data = _read_bounded(p, refuse)
     except FileNotFoundError:
         raise refuse("file does not exist") from None
     except IsADirectoryError:
@@ -376,6 +444,11 @@ def read_file(path: str | Path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise refuse(f"is not valid TOML: {e}") from None
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise refuse(
+            "nests arrays or inline tables too deeply to parse (deeper than Python's recursion "
+            f"limit of {sys.getrecursionlimit()}; a rig.toml holds flat arrays only)"
+        ) from None
 
 
 def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:

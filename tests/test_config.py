@@ -1,5 +1,10 @@
 """The configuration refuses what it must, naming the key, the value and the rule."""
 
+import os
+import stat
+import sys
+from pathlib import Path
+
 import pytest
 
 from rig import config
@@ -299,3 +304,75 @@ def test_a_user_file_gives_exactly_its_values_where_set_and_the_declared_default
         if isinstance(k.default, list) and k.default and isinstance(k.default[0], float):
             assert all(isinstance(x, float) for x in got), k.dotted
     assert cfg.to_dict() == config.from_dict(user).to_dict()
+
+
+# --- inputs that are not a config file at all: bounded before they are read ----------------
+
+
+def test_dev_zero_as_config_is_refused_as_a_character_device_naming_the_size_limit():
+    e = refused_path("/dev/zero")
+    only_error(e, "--config", "/dev/zero", "a character device", "not a regular file")
+    assert f"at most {config.MAX_CONFIG_BYTES} bytes" in str(e)
+
+
+@pytest.mark.timeout(30)
+def test_a_fifo_as_config_is_refused_without_blocking_on_it(tmp_path):
+    fifo = tmp_path / "rig.toml"
+    os.mkfifo(fifo)  # no writer ever opens it: a blocking open or read would hang here
+    only_error(refused_path(fifo), "--config", str(fifo), "a FIFO", "not a regular file")
+
+
+def test_a_config_over_the_size_limit_is_refused_naming_its_size_and_the_limit(tmp_path):
+    f = tmp_path / "rig.toml"
+    f.write_bytes(b"# comment\n" * (config.MAX_CONFIG_BYTES // 10 + 1))
+    size = f.stat().st_size
+    only_error(refused_path(f), "--config", str(f), f"is {size} bytes",
+               f"at most {config.MAX_CONFIG_BYTES} bytes")  # fmt: skip
+
+
+def test_a_config_whose_stat_says_empty_is_still_bounded_while_it_is_read(tmp_path, monkeypatch):
+    """/proc files report 0 bytes and a file can grow after its stat: the read itself stops."""
+    f = tmp_path / "rig.toml"
+    f.write_bytes(b"# comment\n" * (config.MAX_CONFIG_BYTES // 10 + 1))
+    real_fstat = os.fstat
+
+    def fstat_reporting_zero(fd):
+        st = list(real_fstat(fd))
+        st[stat.ST_SIZE] = 0
+        return os.stat_result(st)
+
+    monkeypatch.setattr(os, "fstat", fstat_reporting_zero)
+    only_error(refused_path(f), "--config", str(f),
+               f"more than {config.MAX_CONFIG_BYTES} bytes")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "nested", ["[" * 100_000 + "]" * 100_000, "{a = " * 5000 + "1" + "}" * 5000]
+)
+def test_a_config_nested_100k_deep_is_one_config_error_not_a_recursion_error(tmp_path, nested):
+    f = tmp_path / "rig.toml"
+    f.write_text(f"[hexapod]\nmax_velocity = {nested}\n")
+    only_error(refused_path(f), "--config", str(f), "too deeply",
+               f"recursion limit of {sys.getrecursionlimit()}")  # fmt: skip
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("kind", ["dev zero", "fifo", "oversize", "deep"])
+def test_rig_config_show_refuses_unbounded_inputs_with_exit_2_and_one_line(tmp_path, capsys, kind):
+    from rig import cli
+
+    f = tmp_path / "rig.toml"
+    if kind == "dev zero":
+        f = Path("/dev/zero")
+    elif kind == "fifo":
+        os.mkfifo(f)
+    elif kind == "oversize":
+        f.write_bytes(b"#" * (config.MAX_CONFIG_BYTES + 1))
+    else:
+        f.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    assert cli.main(["config", "--show", "--config", str(f)]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"rig config: config error: --config = '{f}': ")
+    assert "Traceback" not in err
