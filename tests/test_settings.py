@@ -233,3 +233,34 @@ def test_a_key_with_no_reader_is_found():
     names = set().union(*(_names_read(m) for m in _modules("rig")))
     assert "max_velocity" in names and "depth_max_mm" in names
     assert "no_such_setting_anywhere" not in names
+
+
+def test_rig_config_write_default_refuses_to_replace_an_existing_file_without_force(
+    tmp_path, capsys
+):
+    mine = tmp_path / "rig.toml"
+    mine.write_text("[hexapod]\nmax_velocity = 5\n", encoding="utf-8")
+    assert cli.main(["config", "--write-default", str(mine)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("rig config: "), err
+    assert str(mine) in err[0] and "--force" in err[0]
+    assert mine.read_text(encoding="utf-8") == "[hexapod]\nmax_velocity = 5\n"  # untouched
+
+
+def test_rig_config_write_default_with_force_replaces_an_existing_file(tmp_path):
+    mine = tmp_path / "rig.toml"
+    mine.write_text("[hexapod]\nmax_velocity = 5\n", encoding="utf-8")
+    assert cli.main(["config", "--write-default", str(mine), "--force"]) == 0
+    assert mine.read_text(encoding="utf-8") == settings_export.default_toml()
+
+
+def test_rig_config_write_default_to_a_folder_is_a_bad_path_even_with_force(tmp_path, capsys):
+    for extra in ([], ["--force"]):
+        assert cli.main(["config", "--write-default", str(tmp_path), *extra]) == 3
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and str(tmp_path) in err[0] and "directory" in err[0], err
+
+
+def test_rig_config_force_without_write_default_path_is_a_usage_error(capsys):
+    assert cli.main(["config", "--schema", "--force"]) == 2
+    assert "--force goes with --write-default PATH" in capsys.readouterr().err

@@ -4,13 +4,18 @@
                                         units, defaults; no unknown keys), for editors
     rig config --show [--config F]      the merged, validated configuration as TOML
     rig config --write-default [PATH]   regenerate rig/default.toml from the declarations
+                                        (an existing PATH only with --force)
 
-A refused --config prints every error and exits 2, as every other command does.
+A refused --config prints every error and exits 2, as every other command does. An existing
+PATH is someone's file (most likely their edited rig.toml): it is replaced only with --force.
+The package's own rig/default.toml (no PATH) is the generated file itself, so regenerating it
+needs no --force.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from pathlib import Path
 
@@ -29,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write the documented default file (default: the package's rig/default.toml)",
     )
     parser.add_argument("--config", type=Path, help="a user rig.toml (with --show)")
+    parser.add_argument(
+        "--force", action="store_true", help="with --write-default PATH: replace an existing file"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.config is not None and not args.show:
         raise UsageError("--config goes with --show")
+    if args.force and not args.write_default:
+        raise UsageError("--force goes with --write-default PATH")
     if args.schema:
         sys.stdout.write(settings_export.json_schema_text())
         return 0
@@ -45,8 +55,21 @@ def run(args: argparse.Namespace) -> int:
 
         sys.stdout.write(load(args.config).text)
         return 0
-    path = Path(args.write_default) if args.write_default else default_path()
-    path.write_text(settings_export.default_toml(), encoding="utf-8")
+    if not args.write_default:
+        path = default_path()
+        path.write_text(settings_export.default_toml(), encoding="utf-8")
+    else:
+        path = Path(args.write_default)
+        if path.is_dir():  # exit 3 (rig.cli), as for any output path that cannot be written
+            raise IsADirectoryError(errno.EISDIR, "is a directory, not a file to write", str(path))
+        # "x": the existence check and the creation are one step, so no file appears between them
+        try:
+            with open(path, "w" if args.force else "x", encoding="utf-8") as f:
+                f.write(settings_export.default_toml())
+        except FileExistsError:
+            raise UsageError(
+                f"--write-default {path}: the file exists; not replaced (add --force to replace it)"
+            ) from None
     print(f"rig config: wrote {path}", file=sys.stderr)
     return 0
 
