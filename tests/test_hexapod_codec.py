@@ -46,14 +46,51 @@ def test_answer_completion_follows_space_lf_continuation():
     assert codec.split_answer(b"X=1 \nY=") == (None, b"X=1 \nY=")
 
 
-def test_axis_rows_pair_with_requested_axes_by_order():
+def test_axis_rows_are_read_by_the_name_each_row_carries():
     assert codec.parse_axis_values(b"X=1.5 \nZ=-3e-2\n", ["X", "Z"]) == {"X": 1.5, "Z": -0.03}
-    assert codec.parse_axis_values(b"A=1 \nB=2\n", ["Y", "Z"]) == {"Y": 1.0, "Z": 2.0}
+    assert codec.parse_axis_values(b"Z=-3e-2 \nX=1.5\n", ["X", "Z"]) == {"X": 1.5, "Z": -0.03}
+    assert list(codec.parse_axis_values(b"Z=2 \nX=1\n", ["X", "Z"])) == ["X", "Z"]
     assert codec.parse_axis_values(b"X=1 \nY=0\n", None, bool) == {"X": True, "Y": False}
 
 
+@pytest.mark.parametrize(
+    "answer, message",
+    [
+        (b"A=1 \nB=2\n", "axis 'A' was not asked for"),  # paired by position, these were Y, Z
+        (b"Y=1 \nY=2\n", "axis 'Y' answered twice"),
+        (b"Y=1\n", "axis 'Z' missing"),
+        (b"Y=1 \nZ=2 \nX=3\n", "axis 'X' was not asked for"),
+    ],
+)
+def test_axis_rows_refuse_an_unasked_repeated_or_missing_axis_naming_the_answer(answer, message):
+    with pytest.raises(codec.ProtocolError, match=message) as e:
+        codec.parse_axis_values(answer, ["Y", "Z"])
+    assert repr(answer) in str(e.value)
+
+
+def _pos_query(reply: bytes) -> tuple[Hexapod, ScriptedTransport]:
+    t = ScriptedTransport([(b"POS? " + ALL + b"\n", reply), (b"ERR?\n", b"0\n")])
+    hx = Hexapod(t, read_timeout_s=0.5)
+    hx.client.open()
+    return hx, t
+
+
+def test_pos_answered_in_another_order_reads_each_axis_by_its_name():
+    hx, t = _pos_query(b"Z=3.25 \nX=1 \nW=-6 \nY=2 \nV=5.5 \nU=-4\n")
+    assert hx.position() == (1.0, 2.0, 3.25, -4.0, 5.5, -6.0)  # Z was read as X by position
+    assert t.done()
+
+
+def test_pos_missing_z_is_refused_naming_the_answer():
+    reply = b"X=1 \nY=2 \nU=4 \nV=5 \nW=6\n"
+    hx, _ = _pos_query(reply)
+    with pytest.raises(codec.ProtocolError) as e:
+        hx.position()
+    assert str(e.value) == (f"axis 'Z' missing from {reply!r} (asked for 6 axes X Y Z U V W)")
+
+
 def test_axis_rows_refuse_wrong_count_bad_bool_and_bare_lf():
-    with pytest.raises(codec.ProtocolError, match="3 axes"):
+    with pytest.raises(codec.ProtocolError, match="'Z' missing .*asked for 3 axes"):
         codec.parse_axis_values(b"X=1 \nY=2\n", ["X", "Y", "Z"])
     with pytest.raises(codec.ProtocolError, match="boolean"):
         codec.parse_axis_values(b"X=1.0\n", ["X"], bool)

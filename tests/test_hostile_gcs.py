@@ -660,6 +660,26 @@ def test_numbers_that_are_not_finite_or_absurdly_long_are_protocol_errors():
     assert codec.parse_int(b"-1024\n") == -1024
 
 
+def test_a_controller_answering_pos_in_another_order_is_read_by_axis_name_over_tcp():
+    """A controller that answers `POS? X Y Z U V W` in its own order: each value is the axis
+    its row names (by row position, Z would be read as X), and an answer without Z is the
+    driver's ProtocolError naming the answer; the link stays usable after it."""
+    box = {"pos": b"Z=3.5 \nY=2 \nX=1 \nW=-6 \nV=5 \nU=-4\n"}
+    ctl = ReplyController(reply=lambda cmd: box["pos"] if cmd == b"POS? X Y Z U V W" else b"0\n")
+    hx = Hexapod(ctl.url, read_timeout_s=1.0)
+    hx.client.open()
+    try:
+        assert tuple(hx.position()) == (1.0, 2.0, 3.5, -4.0, 5.0, -6.0)
+        box["pos"] = b"X=1 \nY=2 \nU=-4 \nV=5 \nW=-6\n"
+        with pytest.raises(ProtocolError, match=r"axis 'Z' missing from b'X=1 \\nY=2 "):
+            hx.position()
+        box["pos"] = b"W=0 \nV=0 \nU=0 \nZ=0 \nY=0 \nX=7\n"
+        assert hx.position().x == 7.0 and hx.client.connected
+    finally:
+        ctl.close()
+        hx.close()
+
+
 # ---------------------------------------------------------------- the mock against a hostile client
 
 

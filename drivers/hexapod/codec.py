@@ -233,22 +233,37 @@ def parse_bool_token(token: str) -> bool:
 def parse_axis_values(
     answer: bytes, axes: Sequence[str] | None = None, kind: type = float
 ) -> dict[str, float | bool]:
-    """`X=1 \\nY=2\\n` -> {'X': 1.0, 'Y': 2.0}.
+    """`X=1 \\nY=2\\n` -> {'X': 1.0, 'Y': 2.0}, keyed by the name each row carries.
 
-    With `axes`, values pair with the requested axes by row order (as PIPython does), and the
-    row count must match; without, the names in the answer are used.
+    With `axes` (what was asked for), the rows must name exactly those axes, each once, in any
+    order: a controller that answers in another order than it was asked has each value read
+    as its own axis, never as the one asked for in that row's place (pairing by position read
+    such a controller's Z as X). A missing, repeated or unasked axis is a ProtocolError naming
+    the answer. The result is in the order of `axes`.
     """
     rows = answer_lines(answer)
-    if axes is not None and len(rows) != len(axes):
-        raise ProtocolError(f"asked for {len(axes)} axes {list(axes)}, got {len(rows)} rows")
     out: dict[str, float | bool] = {}
-    for i, row in enumerate(rows):
+    for row in rows:
         name, sep, value = row.partition("=")
         if not sep:
             raise ProtocolError(f"row {row[:80]!r} is not AXIS=value")
-        key = axes[i] if axes is not None else name.strip()
+        key = name.strip()
+        if axes is not None and key not in axes:
+            raise ProtocolError(
+                f"axis {key[:20]!r} was not asked for {list(axes)} in {answer[:80]!r}"
+            )
+        if key in out:
+            raise ProtocolError(f"axis {key[:20]!r} answered twice in {answer[:80]!r}")
         out[key] = parse_bool_token(value) if kind is bool else parse_number(value)
-    return out
+    if axes is None:
+        return out
+    missing = [ax for ax in axes if ax not in out]
+    if missing:
+        raise ProtocolError(
+            f"axis {missing[0]!r} missing from {answer[:80]!r} (asked for {len(axes)} axes "
+            f"{' '.join(axes)})"
+        )
+    return {ax: out[ax] for ax in axes}
 
 
 def parse_mask(answer: bytes, axes: Sequence[str] = AXES) -> dict[str, bool]:
