@@ -11,6 +11,13 @@ horizon 0) and predicted force (horizon f > 0, plotted at t + f OCT periods), th
 estimate_limit_n, predict_limit_n} replaces them), the latch (an `event` "stop" latches with its
 detail as the cause, "clear" clears it), and stream health (rates, gaps, estimate latency, skips).
 
+Every message comes through rig.bus.Subscriber, so rig.bus.decode_message has checked its part
+count, header and the fields every reader uses; the display then checks the optional fields only
+it reads (an estimate's `latency_ns`, `skipped`, `model`; a wrench's `tip` when it has no
+`force_n`). A message that fails either check is rejected and counted (health `malformed`, and
+`rejects` by reason, `last_error`), never applied: one bad header must not end the bus thread,
+which would leave the page served but frozen.
+
 Who may ask: a browser tab on any site can reach a loopback port. Every request (page, assets,
 `/state.json`, the `/ws` handshake) must carry a Host header naming this display, the bind host,
 127.0.0.1, localhost or [::1] with its port (a DNS-rebound name is refused), and an Origin, when it
@@ -92,6 +99,51 @@ def _parse_detail(detail: str) -> dict | None:
     return obj if isinstance(obj, dict) else None
 
 
+def _int(h: Mapping, key: str, lo: int | None = None) -> None:
+    v = h.get(key)
+    if key in h and (isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo)):
+        rule = "an integer" if lo is None else f"an integer >= {lo}"
+        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be {rule}")
+
+
+def _number(h: Mapping, key: str) -> None:
+    v = h.get(key)
+    ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+    if key in h and not ok:
+        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be a finite number")
+
+
+def check_display_fields(topic: str, h: Mapping) -> None:
+    """MalformedMessage unless every field the display reads of this topic has its type (those
+    decode_message leaves optional included), so apply() never fails half-way through."""
+    _int(h, "t_ns")
+    if topic == "wrench":
+        _number(h, "force_n")
+        tip = h.get("tip")
+        if h.get("force_n") is None and tip is not None:
+            ok = isinstance(tip, list) and len(tip) == 3
+            if ok:
+                ok = all(not isinstance(x, bool) and isinstance(x, int | float) for x in tip)
+            if not ok or not all(math.isfinite(x) for x in tip):
+                raise MalformedMessage(
+                    "field", f"header tip = {str(tip)[:40]!r}: must be 3 finite numbers"
+                )
+    elif topic == "estimate":
+        _int(h, "horizon", 0)
+        _number(h, "force")
+        if "force" not in h:
+            raise MalformedMessage("field", "header has no 'force'")
+        _int(h, "latency_ns")
+        _int(h, "skipped", 0)
+        _int(h, "frame_index")
+        if "model" in h and not isinstance(h["model"], str):
+            raise MalformedMessage(
+                "field", f"header model = {str(h['model'])[:40]!r}: must be text"
+            )
+    elif topic == "volume":
+        _int(h, "frame_index")
+
+
 class DisplayState:
     """What the display knows; thread-safe (the bus thread applies, the UI takes)."""
 
@@ -124,7 +176,9 @@ class DisplayState:
         self.last_frame_index: int | None = None
         self.horizon: int | None = None
         self.no_force = 0  # wrench headers without force_n or tip
-        self.bus: dict[str, Any] = {"gaps": {}, "malformed": 0}
+        self.bus: dict[str, Any] = {"gaps": {}, "malformed": 0, "rejects": {}, "last_error": None}
+        self.rejects: dict[str, int] = {}  # messages the display itself refused, by reason
+        self.last_error: str | None = None
         self.client_drops = 0
         self.clients = 0
         self.refused = 0  # requests refused for their Host or Origin (DisplayServer)
@@ -158,6 +212,13 @@ class DisplayState:
         """Take one bus message into the state."""
         now = time.monotonic_ns() if t_recv_ns is None else t_recv_ns
         h = msg.header
+        try:
+            check_display_fields(msg.topic, h)
+        except MalformedMessage as e:
+            with self._lock:
+                self.rejects[e.reason] = self.rejects.get(e.reason, 0) + 1
+                self.last_error = f"topic {msg.topic!r}: {e}"
+            return
         with self._lock:
             arr = self._arrivals.setdefault(msg.topic, deque(maxlen=20_000))
             arr.append(now)
@@ -208,9 +269,28 @@ class DisplayState:
         elif kind == "clear":
             self.latch = {"stopped": False, "cause": "", "t": round(t, 3)}
 
-    def set_bus_counters(self, gaps: Mapping[str, int], malformed: int) -> None:
+    def set_bus_counters(
+        self,
+        gaps: Mapping[str, int],
+        malformed: int,
+        rejects: Mapping[str, int] | None = None,
+        last_error: str | None = None,
+    ) -> None:
+        """The subscribers' counters (rig.bus.Subscriber): gaps, rejects and the newest reason."""
         with self._lock:
-            self.bus = {"gaps": dict(gaps), "malformed": int(malformed)}
+            self.bus = {
+                "gaps": dict(gaps),
+                "malformed": int(malformed),
+                "rejects": dict(rejects or {}),
+                "last_error": last_error,
+            }
+
+    def _rejects(self) -> tuple[int, dict[str, int]]:
+        """Every rejected message: the subscribers' and the display's own, by reason."""
+        by = dict(self.bus.get("rejects") or {})
+        for k, v in self.rejects.items():
+            by[k] = by.get(k, 0) + v
+        return int(self.bus["malformed"]) + sum(self.rejects.values()), by
 
     def _rate(self, topic: str, now: int) -> float:
         arr = self._arrivals.get(topic)
@@ -227,6 +307,7 @@ class DisplayState:
             p50, p99 = np.percentile(lat, [50, 99]) / 1e6
             latency = {"last": round(lat[-1] / 1e6, 2), "p50": round(p50, 2), "p99": round(p99, 2)}
         topics = ("wrench", "estimate", "event", "volume", "image")
+        malformed, rejects = self._rejects()
         return {
             "now": round(self._t(now), 4),
             "window_s": self.window_s,
@@ -236,7 +317,9 @@ class DisplayState:
                 "rate_hz": {k: self._rate(k, now) for k in topics if k in self._arrivals},
                 "age_s": {k: round((now - v) / 1e9, 2) for k, v in self._last_arrival.items()},
                 "gaps": self.bus["gaps"],
-                "malformed": self.bus["malformed"],
+                "malformed": malformed,
+                "rejects": rejects,
+                "last_error": self.last_error or self.bus.get("last_error"),
                 "latency_ms": latency,
                 "skipped": self.skipped,
                 "model": self.model,
@@ -340,7 +423,14 @@ class BusFeed:
             for s in self.subs:
                 for k, v in s.gaps.items():
                     gaps[k] = gaps.get(k, 0) + v
-            self.state.set_bus_counters(gaps, sum(s.malformed for s in self.subs))
+            rejects: dict[str, int] = {}
+            for s in self.subs:
+                for k, v in s.rejects.items():
+                    rejects[k] = rejects.get(k, 0) + v
+            errors = [s.last_error for s in self.subs if s.last_error]
+            self.state.set_bus_counters(
+                gaps, sum(s.malformed for s in self.subs), rejects, errors[-1] if errors else None
+            )
 
     def close(self) -> None:
         self._stop.set()

@@ -159,6 +159,62 @@ def test_websocket_sends_a_snapshot_then_updates_at_the_configured_rate(live):
     assert elapsed > 12 / server.update_hz * 0.5  # paced, not a flood
 
 
+def state_json(url: str) -> dict:
+    return json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
+
+
+def wait_for_state(url: str, done, timeout_s: float = 10.0) -> dict:
+    """The served state once `done(state)` holds (polled until a deadline)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        state = state_json(url)
+        if done(state) or time.monotonic() > deadline:
+            return state
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"latency_ns": "x"}, {"skipped": "x"}, {"skipped": -1}, {"model": ["resnet4d"]}],
+    ids=["latency_ns text", "skipped text", "skipped negative", "model a list"],
+)
+def test_an_estimate_with_a_wrong_field_type_is_counted_and_the_display_keeps_updating(live, bad):
+    server, url, _, estimator = live
+    t = time.monotonic_ns()
+    estimator.publish("estimate", {**bus.estimate_header(0, t, 1, 0, 0.9, 3_000_000, "m"), **bad})
+    for i in range(1, 4):  # the same publisher: they arrive after the bad one
+        estimator.publish(
+            "estimate", bus.estimate_header(i, t + i, 1 + i, 0, 0.1 * i, 2_000_000, "m")
+        )
+    state = wait_for_state(url, lambda s: s["counts"]["estimated"] >= 3)
+    assert state["counts"]["estimated"] == 3, state["health"]  # every good one, not the bad one
+    assert state["last"]["estimated"] == 0.3
+    health = state["health"]
+    assert health["malformed"] == 1 and health["rejects"] == {"field": 1}, health
+    assert "estimate" in health["last_error"] and next(iter(bad)) in health["last_error"]
+    assert server._feed._thread.is_alive()
+    # and later messages still arrive: the bus thread lives on
+    estimator.publish("estimate", bus.estimate_header(9, t + 9, 10, 0, 0.7, 2_000_000, "m"))
+    state = wait_for_state(url, lambda s: s["counts"]["estimated"] >= 4)
+    assert state["last"]["estimated"] == 0.7
+
+
+def test_a_message_the_bus_rejects_is_counted_in_the_display_health(live):
+    """A header rig.bus.decode_message itself refuses (frame_index text) is its Subscriber's
+    reject, shown in the same health counters."""
+    server, url, _, estimator = live
+    t = time.monotonic_ns()
+    estimator.publish(
+        "estimate", {**bus.estimate_header(0, t, 1, 0, 0.9, 1, "m"), "frame_index": "x"}
+    )
+    estimator.publish("estimate", bus.estimate_header(1, t, 2, 0, 0.4, 1, "m"))
+    state = wait_for_state(
+        url, lambda s: s["counts"]["estimated"] >= 1 and s["health"]["malformed"]
+    )
+    assert state["health"]["malformed"] == 1 and state["health"]["rejects"] == {"field": 1}
+    assert state["last"]["estimated"] == 0.4
+
+
 # --- who may ask: Host and Origin (DNS rebinding, cross-site websocket hijacking) -------------
 
 
