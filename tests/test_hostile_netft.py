@@ -109,7 +109,7 @@ def _chain() -> ForceChain:
 # --- spoofed datagrams --------------------------------------------------------------------
 
 
-def test_spoofed_records_from_another_source_are_counted_and_never_delivered(rig):
+def test_spoofed_records_from_another_source_never_reach_the_client(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=500.0)
     box = endpoint(ready["udp"])
@@ -133,9 +133,8 @@ def test_spoofed_records_from_another_source_are_counted_and_never_delivered(rig
     assert len(rdt) > 300
     assert rdt == list(range(1, len(rdt) + 1))  # the real stream, whole and in order
     assert all(r < 100_000 for r in rdt)
-    assert wait_for(lambda: s.counters["foreign"] >= sent)
     c = s.counters
-    assert c["foreign"] == sent == 500
+    assert sent == 500 and c["foreign"] == 0  # the connected socket: the kernel dropped them
     assert (c["duplicates"], c["lost"], c["sequence_faults"]) == (0, 0, 0)
     assert c["received"] == len(rdt)  # foreign datagrams are not "received" records
 
@@ -156,6 +155,84 @@ def test_the_socket_is_bound_to_the_interface_that_routes_to_the_box(rig):
 def test_an_unresolvable_box_is_refused_naming_the_host():
     with pytest.raises(FTSensorError, match="no-such-box.invalid"):
         ForceSensor(host="no-such-box.invalid", calibration_source="config")
+
+
+def test_a_flood_from_another_port_never_reaches_the_client_and_the_stream_loses_nothing(rig):
+    """50,000 records from another port while the box streams (200k took the receive latency
+    from 0.9 ms to 46 ms when Python read and dropped each one): the connected socket leaves
+    them to the kernel, so none is read, none counted `foreign`, and every record the box sent
+    is delivered in order."""
+    make, sensor = rig
+    mock, ready = make(rate_hz=500.0)
+    s = sensor(mock, ready)
+    seen: list[tuple[int, tuple]] = []
+    s.add_listener(lambda x: seen.append((x.rdt_sequence, x.counts)))
+    s.start()
+    assert wait_for(lambda: len(seen) > 20)
+    marker = (7777,) * 6
+    with Spoofer(s.local_address) as flood:
+        for i in range(50_000):
+            flood.send(codec.pack_record(seen[-1][0] + 1 + i, i, 0, marker))
+        n_after_flood = len(seen)
+        assert wait_for(lambda: len(seen) > n_after_flood + 50)  # the stream goes on
+    s.stop()
+    assert wait_for(lambda: mock.stats["stops"] == 1)
+    assert wait_for(lambda: s.counters["received"] == mock.stats["sent_records"])
+    assert flood.sent == 50_000
+    assert all(counts != marker for _, counts in seen)
+    rdt = [r for r, _ in seen]
+    assert rdt == list(range(1, mock.stats["sent_records"] + 1))  # every record, in order
+    c = s.counters
+    assert c["foreign"] == 0
+    assert (c["lost"], c["malformed"], c["sequence_faults"], c["duplicates"]) == (0, 0, 0, 0)
+
+
+def test_port_unreachable_from_a_vanished_box_is_counted_and_never_blinds_the_stall_check(rig):
+    """A connected UDP socket reports the box's ICMP port-unreachable as ConnectionRefusedError
+    on its next recv or send. A box that sends 10 records and closes its port, while commands
+    keep going to it, keeps those errors coming faster than the 12.5 ms receive timeout: each
+    one is counted `refused`, the stall 50 ms after the last record is still reported, and the
+    same client streams again once a box answers on that port."""
+    make, _ = rig
+    box = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    box.bind(("127.0.0.1", 0))
+    port = box.getsockname()[1]
+    gone = threading.Event()
+
+    def ten_records_then_close() -> None:
+        try:
+            _, client = box.recvfrom(64)  # the start request
+            for k in range(1, 11):
+                box.sendto(codec.pack_record(k, k, 0, (0,) * 6), client)
+        finally:
+            box.close()
+            gone.set()
+
+    threading.Thread(target=ten_records_then_close, daemon=True).start()
+    s = ForceSensor(
+        host="127.0.0.1", udp_port=port, calibration_source="config", stale_periods=25
+    )  # 500 Hz: stale after 50 ms
+    try:
+        stalled = threading.Event()
+        s.add_stall_listener(lambda e: e["kind"] == "stall" and stalled.set())
+        seen: list[int] = []
+        s.add_listener(lambda x: seen.append(x.rdt_sequence))
+        s.start()
+        assert gone.wait(2.0)
+        deadline = time.monotonic() + 3.0
+        while not stalled.is_set() and time.monotonic() < deadline:
+            s.bias()  # each draws an ICMP port unreachable: a refusal about every millisecond
+            stalled.wait(0.001)
+        assert stalled.is_set()
+        assert s.counters["refused"] > 0
+        assert s._client._thread.is_alive()
+        assert seen == list(range(1, 11))
+        again, _ = make(udp_port=port, rate_hz=500.0)
+        s.start()
+        assert wait_for(lambda: len(seen) > 30)
+        assert again.stats["starts"] >= 1 and s.counters["send_errors"] == 0
+    finally:
+        s.close()
 
 
 # --- implausible sequence numbers from the box --------------------------------------------
@@ -236,7 +313,7 @@ def test_a_stall_is_detected_while_rejected_datagrams_keep_arriving(rig):
     assert flood.sent > 500
     assert [e["kind"] for e in events] == ["stall", "resumed"]
     assert 0.3e9 < events[1]["duration_ns"] < 0.6e9
-    assert s.counters["foreign"] > 0
+    assert s.counters["foreign"] == 0  # dropped by the kernel: none of it was even read
 
 
 # --- fuzz: random datagrams from random ports ----------------------------------------------
@@ -279,7 +356,7 @@ datagrams = st.lists(
     on_box_port=st.booleans(),
     batch=datagrams,
 )
-def test_random_datagrams_from_random_ports_are_rejected_counted_and_bounded(
+def test_random_datagrams_from_random_ports_never_reach_the_client_and_stay_bounded(
     streaming, ports, on_box_port, batch
 ):
     s, box, seen = streaming
@@ -299,13 +376,12 @@ def test_random_datagrams_from_random_ports_are_rejected_counted_and_bounded(
         sent = sum(x.sent for x in socks)
         assert wait_for(lambda: len(seen) > n_seen + 5)  # the real stream is still delivered
         assert seen == list(range(seen[0], seen[0] + len(seen)))  # and none of the garbage
-        assert wait_for(lambda: s.counters["foreign"] - before["foreign"] >= sent, 5.0)
         assert time.monotonic() - t0 < 5.0  # bounded time
     finally:
         for x in socks:
             x.close()
     after = s.counters
-    assert after["foreign"] - before["foreign"] == sent  # every one counted, none taken
+    assert sent == len(batch) and after["foreign"] == before["foreign"]  # none even read
     for k in ("malformed", "sequence_faults", "duplicates", "out_of_order", "lost"):
         assert after[k] == before[k], k
     assert len(s._delivery._queue) <= 64  # bounded memory: the queue never grows past its size
@@ -448,7 +524,7 @@ def test_spoofed_zero_force_records_at_500hz_cannot_blind_the_force_limit(tmp_pa
     assert spoofers and spoofers[0].sent > 100, r.status
     assert r.status == "stopped: force limit", r.status
     c = s.sensor.counters
-    assert c["foreign"] > 100 and c["duplicates"] == 0
+    assert c["foreign"] == 0 and c["duplicates"] == 0  # the kernel dropped every spoofed one
     seq = int(r.trip.detail.split("ft_sequence ")[1].split()[0])
     with open_experiment(r.path) as e:
         tip = np.linalg.norm(e["force/tip"], axis=1)
