@@ -14,14 +14,25 @@ saturates). For forces that is 910 to 5.97e7 counts per N, for torques 65536 to 
 N·m (in the box's units: times the unit's size in SI). So a count at the int32 rail is always at
 least the full scale, finite and over any limit the config allows (36 N at most). The 16-bit
 scale factors must be integers 1..65535 (uint16 in READCALINFO).
+
+Reading it from the box is bounded, as the box may be faulty or not the box at all: a socket
+timeout alone bounds each read, not the fetch (a server that sends one byte every 1.5 s held a
+2 s timeout for 120 s), and urllib reads any body whole (a 512 MiB netftapi2.xml took the session
+to 2.1 GB and was accepted). So each fetch has a deadline across connect and every read
+(`FETCH_DEADLINE_S`, each wait is at most what is left of it), and the HTTP document a size
+limit (`MAX_CALIBRATION_DOCUMENT_BYTES`, the real one is a few KB): a declared Content-Length
+over it is refused before the body is read, an undeclared or chunked body once more than the
+limit has arrived. READCALINFO's answer is its fixed 24 bytes; nothing more is read.
 """
 
 from __future__ import annotations
 
+import contextlib
+import http.client
+import io
 import math
 import socket
-import urllib.error
-import urllib.request
+import time
 import xml.etree.ElementTree as ET
 from typing import NamedTuple
 
@@ -54,6 +65,8 @@ _UNIT_ALIASES = {
 SENSOR_RANGE = (36.0, 0.5)  # Nano43 SI-36-0.5 full scale: N, N·m
 FULL_SCALE_MIN_COUNTS = 1 << 15  # the 16-bit resolution of the box's own data path
 FULL_SCALE_MAX_COUNTS = (1 << 31) - 1  # the int32 count of RDT records and CAN long data
+MAX_CALIBRATION_DOCUMENT_BYTES = 1 << 20  # netftapi2.xml; a real box serves a few KB
+FETCH_DEADLINE_S = 5.0  # connect + request + every read of one calibration fetch
 
 
 def _unit(text: str, table: dict[str, float], field: str) -> str:
@@ -209,42 +222,161 @@ def parse_netftapi2(text: str | bytes, source: str = "netftapi2.xml") -> Calibra
     return cal.check(source, {"counts_per_force": "cfgcpf", "counts_per_torque": "cfgcpt"})
 
 
-def read_http(host: str, port: int = 80, timeout: float = 2.0) -> Calibration:
+class _DeadlinePassed(Exception):
+    """The fetch's deadline passed before its answer was complete."""
+
+
+class _Clock:
+    """What is left of one fetch's deadline: every connect, send and recv waits at most that
+    (and at most the per-read timeout), so the fetch as a whole ends by the deadline."""
+
+    def __init__(self, deadline_s: float, timeout: float):
+        self.deadline_s = float(deadline_s)
+        self.timeout = float(timeout)
+        self.end = time.monotonic() + self.deadline_s
+        self.received = 0
+
+    def left(self) -> float:
+        left = self.end - time.monotonic()
+        if left <= 0:
+            raise _DeadlinePassed
+        return min(left, self.timeout)
+
+    @contextlib.contextmanager
+    def cut(self):
+        """A wait that timed out because the deadline came (not the read timeout) raises
+        _DeadlinePassed, so the refusal names the deadline."""
+        try:
+            yield
+        except TimeoutError:
+            if time.monotonic() >= self.end:
+                raise _DeadlinePassed from None
+            raise
+
+
+class _BoundedRaw(io.RawIOBase):
+    """The socket as http.client reads it, each recv bounded by the clock."""
+
+    def __init__(self, sock: socket.socket, clock: _Clock):
+        self._sock = sock
+        self._clock = clock
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        self._sock.settimeout(self._clock.left())
+        n = self._sock.recv_into(b)
+        self._clock.received += n
+        return n
+
+
+class _BoundedSocket:
+    """What http.client.HTTPResponse needs of a socket: makefile() over _BoundedRaw."""
+
+    def __init__(self, sock: socket.socket, clock: _Clock):
+        self._raw = _BoundedRaw(sock, clock)
+
+    def makefile(self, mode: str = "rb") -> io.BufferedReader:
+        return io.BufferedReader(self._raw)
+
+
+def _get_document(host: str, port: int, clock: _Clock, where: str, limit: int) -> bytes:
+    """The body of GET /netftapi2.xml, at most `limit` bytes, or FTSensorError naming `where`."""
+    with socket.create_connection((host, port), timeout=clock.left()) as sock:
+        sock.settimeout(clock.left())
+        sock.sendall(
+            f"GET /netftapi2.xml HTTP/1.1\r\nHost: {host}:{port}\r\n"
+            "Accept-Encoding: identity\r\nConnection: close\r\n\r\n".encode("ascii")
+        )
+        r = http.client.HTTPResponse(_BoundedSocket(sock, clock))  # type: ignore[arg-type]
+        r.begin()
+        if r.status != 200:
+            raise FTSensorError(f"{where}: HTTP {r.status} {r.reason}".rstrip())
+        if r.length is not None and r.length > limit:
+            raise FTSensorError(
+                f"{where}: refused: Content-Length {r.length} bytes is over the {limit} byte "
+                "limit of the calibration document"
+            )
+        body = bytearray()
+        while chunk := r.read(min(1 << 16, limit + 1 - len(body))):
+            body += chunk
+            if len(body) > limit:
+                raise FTSensorError(
+                    f"{where}: refused: more than {limit} bytes of body arrived, over the "
+                    f"{limit} byte limit of the calibration document"
+                )
+        return bytes(body)
+
+
+def read_http(
+    host: str,
+    port: int = 80,
+    timeout: float = 2.0,
+    *,
+    deadline_s: float = FETCH_DEADLINE_S,
+    max_bytes: int = MAX_CALIBRATION_DOCUMENT_BYTES,
+) -> Calibration:
+    """GET /netftapi2.xml within deadline_s in all and at most max_bytes of body (no proxy, no
+    redirect: the box serves it itself); timeout bounds each wait within that."""
     url = f"http://{host}:{port}/netftapi2.xml"
+    where = f"calibration from {url}"
+    clock = _Clock(deadline_s, timeout)
     try:
-        with urllib.request.urlopen(url, timeout=timeout) as r:
-            body = r.read()
-    except (urllib.error.URLError, OSError) as e:
-        raise FTSensorError(f"calibration: GET {url} failed: {e}") from None
-    return parse_netftapi2(body, f"calibration from {url}")
+        with clock.cut():
+            body = _get_document(host, port, clock, where, int(max_bytes))
+    except _DeadlinePassed:
+        raise FTSensorError(
+            f"{where}: refused: no complete answer within the {clock.deadline_s:g} s deadline "
+            f"of the fetch ({clock.received} bytes received)"
+        ) from None
+    except (OSError, http.client.HTTPException) as e:
+        raise FTSensorError(f"calibration: GET {url} failed: {e or type(e).__name__}") from None
+    return parse_netftapi2(body, where)
 
 
-def read_tcp(host: str, port: int = codec.TCP_PORT, timeout: float = 2.0) -> Calibration:
+def read_tcp(
+    host: str,
+    port: int = codec.TCP_PORT,
+    timeout: float = 2.0,
+    *,
+    deadline_s: float = FETCH_DEADLINE_S,
+) -> Calibration:
+    """READCALINFO within deadline_s in all (timeout bounds each wait within that)."""
+    where = f"calibration: READCALINFO from {host}:{port}"
+    clock = _Clock(deadline_s, timeout)
+    buf = bytearray()
     try:
-        with socket.create_connection((host, port), timeout=timeout) as s:
+        with clock.cut(), socket.create_connection((host, port), timeout=clock.left()) as s:
+            s.settimeout(clock.left())
             s.sendall(codec.pack_read_calinfo())
-            buf = b""
             while len(buf) < codec.CALINFO.size:
+                s.settimeout(clock.left())
                 chunk = s.recv(codec.CALINFO.size - len(buf))
                 if not chunk:
                     break
                 buf += chunk
+    except _DeadlinePassed:
+        raise FTSensorError(
+            f"{where}: refused: no complete answer within the {clock.deadline_s:g} s deadline "
+            f"of the fetch ({len(buf)} of {codec.CALINFO.size} bytes received)"
+        ) from None
     except OSError as e:
-        raise FTSensorError(f"calibration: READCALINFO from {host}:{port} failed: {e}") from None
+        raise FTSensorError(f"{where} failed: {e}") from None
     try:
-        info = codec.unpack_calinfo(buf)
+        info = codec.unpack_calinfo(bytes(buf))
     except codec.CodecError as e:
-        raise FTSensorError(f"calibration: READCALINFO from {host}:{port}: {e}") from None
+        raise FTSensorError(f"{where}: {e}") from None
     return Calibration.from_calinfo(info, "tcp", f"calibration from READCALINFO at {host}:{port}")
 
 
-def load(section: dict, timeout: float = 2.0) -> Calibration:
+def load(section: dict, timeout: float = 2.0, deadline_s: float = FETCH_DEADLINE_S) -> Calibration:
     """The calibration the [ftsensor] section names: "tcp", "http" or "config"."""
     how = section["calibration"]
     if how == "tcp":
-        return read_tcp(section["host"], int(section["tcp_port"]), timeout)
+        return read_tcp(section["host"], int(section["tcp_port"]), timeout, deadline_s=deadline_s)
     if how == "http":
-        return read_http(section["host"], int(section["http_port"]), timeout)
+        return read_http(section["host"], int(section["http_port"]), timeout, deadline_s=deadline_s)
     if how == "config":
         return Calibration.from_config(section)
     raise FTSensorError(f"ftsensor.calibration = {how!r}: must be 'tcp', 'http' or 'config'")
