@@ -9,7 +9,9 @@ float, bool, None, lists, tuples, dicts) and nothing else:
 - the training state (`<out>.last.pt`, format `octforce-train-state/1`): raw weights, optimizer,
   EMA, epoch, step, best score, history; read by `rig train --resume` (`load_state`).
 
-Reading uses `torch.load(weights_only=True)`: a pickle that names any other global (a crafted
+Before anything is loaded, the sizes the archive declares (what torch.load would allocate and
+inflate) are checked against MAX_ARCHIVE_BYTES, so a small file of compressed zeros declaring
+gigabytes is refused without allocating them. Reading uses `torch.load(weights_only=True)`: a pickle that names any other global (a crafted
 file's `os.system`, a `__reduce__` calling a function) is refused before it is called. Whatever is
 wrong with a file (missing, not a zip archive, a pickle of other objects, a bare state dict, wrong
 keys or types, another format version, an unknown model, weights that do not fit the model) is one
@@ -40,6 +42,13 @@ FORMAT = "octforce-checkpoint/1"
 STATE_FORMAT = "octforce-train-state/1"
 MAX_HISTORY = 1000  # p and f beyond this are not a model of ours (and would allocate p frames)
 MAX_DEPTH = 4096  # preprocessing depth samples
+# What a checkpoint's zip archive may declare, uncompressed, in all (and so in any one member).
+# torch.load allocates each member at the size the archive declares and inflates it there, so a
+# 2 MB file of deflated zeros declaring 1.5 GiB took serve/evaluate/export to 1.8 GB RSS before
+# anything could refuse it. Measured (torch 2.13): the zoo's largest model checkpoint is 8.0 MB
+# (resnet3d-s-w, resnet3d-st-w; 7.99 MB of weights), its training state (<out>.last.pt: weights,
+# Adam moments, EMA) 32.0 MB; 256 MiB is 8 times the largest training state.
+MAX_ARCHIVE_BYTES = 256 << 20
 
 # keys every model checkpoint has, with the type each must hold
 _CHECKPOINT_KEYS: dict[str, type | tuple[type, ...]] = {
@@ -169,6 +178,34 @@ def _unpickle_reason(e: BaseException) -> str:
     return first[:200]
 
 
+def _mib(n: int) -> str:
+    return f"{n / (1 << 20):.1f} MiB"
+
+
+def _check_archive(path: Path) -> None:
+    """CheckpointError unless the sizes the archive declares (its central directory: no member
+    is inflated here) stay within MAX_ARCHIVE_BYTES, in all and per member."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = z.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, EOFError) as e:
+        raise CheckpointError(path, f"not a readable zip archive ({e})") from None
+    except OSError as e:
+        raise CheckpointError(path, f"cannot be read ({e.strerror or e})") from None
+    if not members:
+        raise CheckpointError(path, "an empty zip archive, not a checkpoint written by rig train")
+    largest = max(members, key=lambda m: m.file_size)
+    total = sum(m.file_size for m in members)
+    if total > MAX_ARCHIVE_BYTES:
+        raise CheckpointError(
+            path,
+            f"refused before loading: its archive declares {total} bytes ({_mib(total)}) "
+            f"uncompressed in {len(members)} members, the largest {largest.filename!r} of "
+            f"{largest.file_size} bytes, in {path.stat().st_size} bytes on disk; a checkpoint "
+            f"may declare at most {MAX_ARCHIVE_BYTES} bytes ({_mib(MAX_ARCHIVE_BYTES)})",
+        )
+
+
 def read(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
     """The dict a checkpoint file holds, read with `weights_only=True`; CheckpointError for a
     file that is missing, not a torch zip archive, or holds anything but tensors and plain
@@ -186,6 +223,7 @@ def read(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
         raise CheckpointError(
             path, "not a checkpoint written by rig train (not a torch.save zip archive)"
         )
+    _check_archive(path)
     from torch.torch_version import TorchVersion  # a str subclass older checkpoints hold
 
     try:

@@ -8,9 +8,11 @@ from __future__ import annotations
 import os
 import pathlib
 import pickle
+import struct
 import subprocess
 import sys
 import zipfile
+import zlib
 
 import pytest
 import torch
@@ -357,3 +359,141 @@ def test_a_crash_while_training_saves_leaves_the_previous_run_intact(tmp_path, d
     assert load_checkpoint(out)["metrics"]["step"] == 2
     assert load_state(state_path(out), model_name=MODEL)["step"] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.last.pt", "run.pt"]
+
+
+# --- decompression bombs: what the archive declares is checked before torch.load allocates it --
+
+BOMB_BYTES = 3 << 29  # 1.5 GiB of zeros, as in the issue
+
+
+def _deflated_zeros(n_mib: int) -> tuple[bytes, int]:
+    """A raw deflate stream of n_mib MiB of zeros and its CRC-32, built without holding them:
+    after a full flush deflate starts afresh, so every MiB compresses to the same bytes."""
+    mib = bytes(1 << 20)
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    block = c.compress(mib) + c.flush(zlib.Z_FULL_FLUSH)
+    crc = 0
+    for _ in range(n_mib):
+        crc = zlib.crc32(mib, crc)
+    return block * n_mib + c.flush(), crc
+
+
+def _zip_with_bomb(src: pathlib.Path, dst: pathlib.Path, member: str, n_mib: int) -> None:
+    """`src`'s zip members (stored, as torch.save writes them), `member` replaced by deflated
+    zeros declaring n_mib MiB: a real checkpoint's layout whose one tensor record is a bomb."""
+    with zipfile.ZipFile(src) as z:
+        members = [(i.filename, z.read(i)) for i in z.infolist()]
+    assert member in dict(members)
+    local, central = bytearray(), bytearray()
+    for name, data in members:
+        raw = name.encode()
+        if name == member:
+            body, crc = _deflated_zeros(n_mib)
+            method, size = 8, n_mib << 20
+        else:
+            body, crc, method, size = data, zlib.crc32(data), 0, len(data)
+        at = len(local)
+        head = struct.pack("<HHHHHIIIHH", 20, 0, method, 0, 0x21, crc, len(body), size,
+                           len(raw), 0)  # fmt: skip
+        local += b"PK\x03\x04" + head + raw + body
+        central += b"PK\x01\x02" + struct.pack("<H", 20) + head + struct.pack("<HHHII", 0, 0, 0,
+                                                                             0, at) + raw  # fmt: skip
+    end = struct.pack("<HHHHIIH", 0, 0, len(members), len(members), len(central), len(local), 0)
+    dst.write_bytes(bytes(local + central + b"PK\x05\x06" + end))
+
+
+@pytest.fixture
+def bomb(tmp_path) -> pathlib.Path:
+    good = checkpoint.save(_good_checkpoint_dict(), tmp_path / "good.pt")
+    path = tmp_path / "bomb.pt"
+    _zip_with_bomb(good, path, "archive/data/0", BOMB_BYTES >> 20)
+    return path
+
+
+def test_the_crafted_bomb_is_small_on_disk_and_really_declares_and_inflates_to_1_5_gib(bomb):
+    """The payload is live: a few MB on disk, a member declaring 1.5 GiB whose first MiB
+    inflates to zeros (read as a stream: nothing near its size is allocated here)."""
+    assert bomb.stat().st_size < 3 << 20
+    with zipfile.ZipFile(bomb) as z:
+        info = z.getinfo("archive/data/0")
+        assert info.file_size == BOMB_BYTES and info.compress_type == zipfile.ZIP_DEFLATED
+        with z.open(info) as f:
+            assert f.read(1 << 20) == bytes(1 << 20)
+
+
+def test_a_checkpoint_declaring_1_5_gib_is_refused_before_torch_load_reads_it(bomb, monkeypatch):
+    from inference.runtime import StreamingEstimator
+    from rig.commands.serve import load_estimator
+
+    def no_load(*args, **kwargs):
+        raise AssertionError("torch.load was called on a checkpoint that declares 1.5 GiB")
+
+    monkeypatch.setattr(torch, "load", no_load)
+    loaders = {
+        "checkpoint.read": lambda: checkpoint.read(bomb),
+        "load_model (evaluate, export)": lambda: load_model(bomb),
+        "load_state (train --resume)": lambda: load_state(bomb),
+        "StreamingEstimator.from_checkpoint": lambda: StreamingEstimator.from_checkpoint(bomb),
+        "rig serve's load_estimator": lambda: load_estimator(str(bomb), "cpu"),
+    }
+    for name, load in loaders.items():
+        with pytest.raises(CheckpointError) as e:
+            load()
+        msg = str(e.value)
+        assert msg.startswith(f"checkpoint {bomb}: refused before loading"), (name, msg)
+        assert f"the largest 'archive/data/0' of {BOMB_BYTES} bytes" in msg, msg
+        assert f"at most {checkpoint.MAX_ARCHIVE_BYTES} bytes" in msg and "\n" not in msg
+        assert e.value.exit_code == BAD_FILE
+
+
+@pytest.mark.parametrize("command", ["evaluate", "export"])
+def test_rig_evaluate_and_export_refuse_the_bomb_with_one_line_and_exit_3(
+    bomb, tmp_path, capsys, command
+):
+    from rig import cli
+
+    args = {"evaluate": ["--data", str(tmp_path)],
+            "export": ["--format", "onnx", "--out", str(tmp_path / "m.onnx")]}[command]  # fmt: skip
+    assert cli.main([command, "--checkpoint", str(bomb), *args]) == BAD_FILE
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"rig {command}: checkpoint {bomb}: refused"), err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_members_each_under_the_limit_are_refused_when_their_declared_total_is_over_it(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setattr(checkpoint, "MAX_ARCHIVE_BYTES", 3 << 20)
+    path = tmp_path / "many.pt"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for i in range(4):  # 1 MiB each, 4 MiB in all
+            z.writestr(f"archive/data/{i}", bytes(1 << 20))
+    with pytest.raises(CheckpointError, match=rf"declares {4 << 20} bytes .* in 4 members"):
+        checkpoint.read(path)
+
+
+def test_the_zoos_largest_checkpoint_and_training_state_are_well_inside_the_limit(tmp_path):
+    """The limit is chosen from what rig train writes: the largest model of the zoo, its
+    checkpoint and its training state (weights, Adam moments, EMA) as train.py saves them."""
+    from inference import models
+    from inference.train import EMA
+
+    def weights(name: str) -> int:
+        with torch.device("meta"):  # sizes without allocating or initialising any weight
+            model = models.build(name)
+        return sum(t.numel() * t.element_size() for t in model.state_dict().values())
+
+    largest = max(models.NAMES, key=weights)
+    model = models.build(largest)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    for p in model.parameters():
+        p.grad = torch.zeros_like(p)
+    opt.step()  # the Adam moments exist, as in every saved state
+    state = checkpoint.save({"format": STATE_FORMAT, "model_name": largest,
+                             "model": model.state_dict(), "optimizer": opt.state_dict(),
+                             "ema": EMA(model).state_dict(), "epoch": 0, "step": 1, "best": 1.0,
+                             "history": []}, tmp_path / "largest.last.pt")  # fmt: skip
+    with zipfile.ZipFile(state) as z:
+        declared = sum(i.file_size for i in z.infolist())
+    assert declared * 4 < checkpoint.MAX_ARCHIVE_BYTES, (largest, declared)
+    assert load_state(state, model_name=largest)["step"] == 1
