@@ -25,6 +25,15 @@ A file that is not ours, or not whole, raises ExperimentFileError naming the fil
 wrong (missing, a directory, not HDF5, another schema, truncated at byte N of M with the last
 intact volume); a truncated file is only read with allow_truncated=True, and then only its rows
 whose chunks lie inside the file: data that was never written is never returned.
+
+A closed file is cross-checked against what its recorder says it wrote: the root attribute
+`counters` (recorder.Recorder stores `<stream>.written` at close, after the last flush; the writer
+itself keeps no row count in the file) must equal each dataset's length, and every dataset's last
+row must lie in a chunk that was written. A file lengthened past its data (h5py resize) is then
+refused as "inconsistent", naming the dataset, its length and the recorded count, instead of
+reading millions of fill-value rows. `exp.verify()` goes further at the cost of walking every
+chunk index (what `rig inspect` runs): every row's chunk present and inside the file, every root
+attribute readable, the first and last volume read; a file whose data fails that is "damaged".
 """
 
 from __future__ import annotations
@@ -54,7 +63,8 @@ LIVE_MTIME_S = 5.0  # with no /proc to ask: a file flagged open and this fresh i
 
 class ExperimentFileError(ValueError):
     """The file cannot be read as an experiment file; str() is one line naming the file and what
-    is wrong. `kind`: missing, directory, not a file, not hdf5, schema, truncated, damaged."""
+    is wrong. `kind`: missing, directory, not a file, not hdf5, schema, truncated, damaged,
+    inconsistent."""
 
     exit_code = 3  # rig.cli: a bad file or path
 
@@ -173,7 +183,16 @@ class Experiment:
             self._open(sb, allow_truncated)
             check_schema(self._f, self.path)
             self.schema = SCHEMA
-            self.refresh()
+            try:
+                self.refresh()
+                if self.mode == "closed":
+                    self._check_recorded()
+            except ExperimentFileError:
+                raise
+            except Exception as e:  # a dataset the schema check found but cannot be opened
+                raise self._fail(
+                    f"damaged: its HDF5 structure cannot be read: {_first_line(e)}", "damaged"
+                ) from None
         except BaseException:
             self.close()
             raise
@@ -250,10 +269,12 @@ class Experiment:
                 if name in f:
                     f[name].refresh()
         attrs = {}
+        self.unreadable_attrs: list[str] = []
         for k in f.attrs:
             try:
                 v = f.attrs[k]
             except Exception:  # its value lies past a cut: left out, never made up
+                self.unreadable_attrs.append(k)
                 continue
             attrs[k] = v.item() if isinstance(v, np.generic) else v
         self.attrs = attrs
@@ -294,6 +315,96 @@ class Experiment:
         if len(wt):
             out["wrench_t_s"] = (int(wt[-1]) - t0) / 1e9
         return out
+
+    # ------------------------------------------------------------------ consistency
+    def _recorded(self) -> dict[str, int]:
+        """Rows per dataset the recorder says it wrote (root `counters`, `<stream>.written`),
+        for a file closed with a final status; {} where the file does not say (written by an
+        ExperimentWriter alone, or by an older recorder), or says it for a moment that is not
+        its end (still "recording", or "interrupted" by `rig recover`: counters of the last
+        periodic store, older than the last flush)."""
+        status = self.status
+        if (
+            status in ("", "recording")
+            or status.startswith("interrupted")
+            or ("recovered" in self.attrs)
+        ):
+            return {}
+        try:
+            counters = self.counters
+        except ValueError:
+            return {}
+        out: dict[str, int] = {}
+        for stream in ("volume", "wrench", "pose", "estimate", "label"):
+            # labels are appended with their volumes, one each
+            c = counters.get("volume" if stream == "label" else stream)
+            n = c.get("written") if isinstance(c, dict) else None
+            if isinstance(n, int) and not isinstance(n, bool):
+                out.update({name: n for name in STREAMS[stream]})
+        return out
+
+    def _check_recorded(self) -> None:
+        """ExperimentFileError("inconsistent") for a dataset longer or shorter than its recorder
+        wrote, or whose last row lies in a chunk that was never written (cheap: one chunk-index
+        lookup per dataset, no data read)."""
+        recorded = self._recorded()
+        for name in LAYOUT:
+            if name not in self._f:
+                continue
+            ds = self._f[name]
+            n = int(ds.shape[0])
+            want = recorded.get(name)
+            if want is not None and n != want:
+                raise self._fail(
+                    f"inconsistent: /{name} holds {n} rows, but its recorder wrote {want} "
+                    f"(counters {self._stream_of(name)}.written); status {self.status!r} "
+                    "cannot be trusted",
+                    "inconsistent",
+                    {"dataset": name, "rows": n, "recorded": want},
+                )
+            if n and ds.chunks is not None:
+                try:
+                    last = ds.id.get_chunk_info_by_coord((n - 1,) + (0,) * (ds.ndim - 1))
+                except Exception as e:
+                    raise self._fail(
+                        f"damaged: the chunk index of /{name} cannot be read at its last row "
+                        f"{n - 1}: {_first_line(e)}",
+                        "damaged",
+                        {"dataset": name, "rows": n},
+                    ) from None
+                if last.byte_offset is None:
+                    raise self._fail(
+                        f"inconsistent: /{name} holds {n} rows, but its last row lies in a chunk "
+                        "that was never written (the dataset was lengthened past its data)",
+                        "inconsistent",
+                        {"dataset": name, "rows": n, "recorded": want},
+                    )
+
+    def verify(self) -> None:
+        """ExperimentFileError("damaged") unless what the file holds passes the checks it can be
+        given without reading every sample: every root attribute readable, every row of every
+        dataset in a chunk that its index finds inside the file (this walks each chunk index,
+        whose blocks carry checksums), the first and the last volume read."""
+        size = self.path.stat().st_size
+        if self.unreadable_attrs:
+            names = ", ".join(self.unreadable_attrs)
+            raise self._fail(f"damaged: root attribute(s) {names} cannot be read", "damaged")
+        for stream, names in STREAMS.items():
+            n = self._len[stream]
+            for name in names:
+                if name not in self._f or not n:
+                    continue
+                good = h5file.intact_rows(self._f[name], size)
+                if good < n:
+                    raise self._fail(
+                        f"damaged: only the first {good} of {n} rows of /{name} are found in the "
+                        "file (the others were never written, or its chunk index is damaged)",
+                        "damaged",
+                        {"dataset": name, "rows": n, "intact": good},
+                    )
+        if self.n_volumes:
+            self.volume(0)
+            self.volume(self.n_volumes - 1)
 
     # ------------------------------------------------------------------ metadata
     @property

@@ -259,3 +259,137 @@ def test_clearing_the_open_flags_rewrites_a_checksum_the_library_accepts(tmp_pat
     assert not after.open_for_write and after.version == 3
     with h5py.File(copy, "r") as g:
         assert g["x"][()].tolist() == list(range(10))
+
+
+# --- files that declare more (or other) rows than were written --------------------------------
+
+
+def recorded(path: Path, n_volumes: int = 24) -> dict:
+    """A closed file written as a session writes it, through recorder.Recorder, whose counters
+    (`<stream>.written`) say what it wrote; returns those counters."""
+    from _recorder_helpers import make_writer, vol, wr
+
+    from recorder.recorder import Recorder
+
+    rec = Recorder(make_writer(path, volume_shape=SHAPE), wrench_period_ns=2_000_000).start()
+    t0 = 10**12
+    for k in range(8 * n_volumes + 40):
+        rec.put_wrench(wr(k, t0 + k * 2_000_000), tip=(0.0, 0.0, 0.001 * k))
+    for i in range(n_volumes):
+        rec.put_volume(vol(i, t0 + i * 16_666_667, SHAPE))
+        rec.put_pose(t0 + i * 16_666_667, [0, 0, -0.01 * i, 0, 0, 0], [0, 0, -0.01 * i, 0, 0, 0])
+    return rec.close("complete")
+
+
+def resize_stream(path: Path, prefix: str, rows: int) -> None:
+    """Every dataset of one stream set to `rows` (h5py resize: no data written)."""
+    with h5py.File(path, "a") as f:
+        for name in f[prefix]:
+            f[f"{prefix}/{name}"].resize(rows, axis=0)
+
+
+def inspect_line(p: Path, capsys) -> tuple[int, str, str]:
+    code = rig(["inspect", str(p)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_a_closed_file_resized_to_5m_wrench_rows_is_inconsistent_for_inspect_and_plot(
+    tmp_path, capsys
+):
+    p = tmp_path / "exp-000.h5"
+    written = recorded(p)["wrench"]["written"]
+    assert rig(["inspect", str(p)]) == 0 and "complete" in capsys.readouterr().out  # control
+    resize_stream(p, "force", 5_000_000)
+    with pytest.raises(ExperimentFileError) as info:
+        open_experiment(p)
+    e = info.value
+    assert e.kind == "inconsistent" and e.detail["rows"] == 5_000_000
+    assert e.detail["recorded"] == written and e.detail["dataset"].startswith("force/")
+    assert f"holds 5000000 rows, but its recorder wrote {written}" in str(e)
+    for command in ("inspect", "plot"):
+        png = tmp_path / "out.png"
+        code = rig([command, str(p), *(["-o", str(png)] if command == "plot" else [])])
+        out, err = capsys.readouterr()
+        assert code == 3 and out == "", (code, out)
+        assert err.count("\n") == 1 and err.startswith(f"rig {command}: {p}: inconsistent: /force/")
+        assert "5000000" in err and str(written) in err and not png.exists()
+
+
+def test_a_stream_shorter_than_its_recorder_wrote_is_inconsistent(tmp_path):
+    p = tmp_path / "exp-000.h5"
+    written = recorded(p)["pose"]["written"]
+    resize_stream(p, "hexapod", written // 2)
+    with pytest.raises(ExperimentFileError, match=rf"/hexapod/\w+ holds {written // 2} rows, but "
+                       rf"its recorder wrote {written} \(counters pose.written\)"):  # fmt: skip
+        open_experiment(p)
+
+
+def test_a_file_without_counters_lengthened_past_its_data_is_inconsistent(whole, tmp_path):
+    """A file the writer wrote alone (no recorder counters): its last rows lie in chunks that
+    were never written, and that is found without reading them."""
+    p = tmp_path / "exp-000.h5"
+    p.write_bytes(whole.read_bytes())
+    resize_stream(p, "force", 5_000_000)
+    with pytest.raises(ExperimentFileError) as info:
+        open_experiment(p)
+    assert info.value.kind == "inconsistent"
+    assert "holds 5000000 rows, but its last row lies in a chunk that was never written" in str(
+        info.value
+    )
+
+
+def test_a_file_whose_second_half_is_zeroed_is_damaged_for_inspect_never_complete(
+    whole, tmp_path, capsys
+):
+    data = bytearray(whole.read_bytes())
+    data[len(data) // 2 :] = bytes(len(data) - len(data) // 2)
+    p = tmp_path / "exp-000.h5"
+    p.write_bytes(bytes(data))
+    code, out, err = inspect_line(p, capsys)
+    assert code == 3 and out == "" and "complete" not in err
+    assert err.count("\n") == 1 and err.startswith(f"rig inspect: {p}: damaged: "), err
+
+
+def test_a_file_whose_root_attribute_heap_is_damaged_fails_verify_and_inspect(
+    whole, tmp_path, capsys
+):
+    """Its datasets open, so the reader opens it; the status cannot be read, and inspect says
+    so rather than show a blank status."""
+    data = bytearray(whole.read_bytes())
+    at = data.rfind(b"GCOL")  # the global heap holding the variable-length root attributes
+    assert at > 0
+    data[at] ^= 0x20
+    p = tmp_path / "exp-000.h5"
+    p.write_bytes(bytes(data))
+    with open_experiment(p) as e, pytest.raises(ExperimentFileError) as info:
+        e.verify()
+    assert info.value.kind == "damaged" and "cannot be read" in str(info.value)
+    code, out, err = inspect_line(p, capsys)
+    assert code == 3 and out == "" and err.startswith(f"rig inspect: {p}: damaged: root attribute")
+
+
+def test_volumes_missing_in_the_middle_of_a_file_fail_verify_and_inspect(whole, tmp_path, capsys):
+    """Rows 60..118 of /oct/volume never written (cut off and lengthened again, the last one
+    written): the last row's chunk is there, so only walking the chunk index finds the hole."""
+    p = tmp_path / "exp-000.h5"
+    p.write_bytes(whole.read_bytes())
+    with h5py.File(p, "a") as f:
+        ds = f["oct/volume"]
+        ds.resize(60, axis=0)
+        ds.resize(N, axis=0)
+        ds[N - 1] = np.full(SHAPE, N, np.uint16)
+    with open_experiment(p) as e:
+        assert e.n_volumes == N  # opens: every cheap check passes
+        with pytest.raises(ExperimentFileError) as info:
+            e.verify()
+    assert info.value.detail == {"dataset": "oct/volume", "rows": N, "intact": 60}
+    code, out, err = inspect_line(p, capsys)
+    assert code == 3 and out == "" and "complete" not in err
+    assert f"damaged: only the first 60 of {N} rows of /oct/volume" in err
+
+
+def test_a_whole_file_passes_verify(whole):
+    with open_experiment(whole) as e:
+        e.verify()
+        assert e.status == "complete"

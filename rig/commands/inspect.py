@@ -5,6 +5,11 @@ it says so, and that `rig recover FILE` makes it a plain HDF5 file again). A fil
 experiment file, or not whole (missing, a folder, text, another schema, truncated), gets one line
 naming it and what is wrong, on stderr, and exit status 3; a truncated one with its last intact
 volume. Reading never hangs (recorder.reader).
+
+A closed file is not called by its status alone: the reader refuses one whose datasets do not match
+what its recorder wrote ("inconsistent"), and inspect also runs `Experiment.verify()` (every chunk
+index walked, every attribute and the first and last volume read), so a file whose data fails its
+checks is reported "damaged" (exit 3), never `complete`.
 """
 
 from __future__ import annotations
@@ -58,6 +63,8 @@ def summarize(path: Path) -> dict[str, Any]:
     from recorder import open_experiment
 
     with open_experiment(path) as e:
+        if e.mode == "closed":  # the others are cut to their intact rows when opened
+            e.verify()
         vt, wt = e["oct/t_ns"], e["force/t_ns"]
         fi, rdt = e["oct/frame_index"], e["force/rdt_sequence"].astype(np.int64)
         valid = e["label/valid"]
