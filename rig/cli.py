@@ -29,7 +29,7 @@ Besides that protocol, main() maps a declared set of standard and project errors
   3, printed as `<filename>: <reason>`;
 - ConnectionRefusedError, ConnectionResetError, ConnectionAbortedError: 4;
 - rig.devices.DeviceLost: 4; any other rig.devices.SessionError: 1;
-- KeyboardInterrupt: 130.
+- KeyboardInterrupt: 130 (a rig.signal_stop.SessionSignal: 128 + the signal's number).
 
 Anything else is a bug, not an input error: it propagates with its traceback (exit status 1).
 """
@@ -150,9 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(rest)
     try:
         return int(module.run(args) or 0)
-    except KeyboardInterrupt:
-        print(f"rig {name}: interrupted", file=sys.stderr)
-        return INTERRUPTED
+    except KeyboardInterrupt as e:  # Ctrl-C, or rig.signal_stop.SessionSignal (128 + its number)
+        print(f"rig {name}: interrupted ({e or 'SIGINT'})", file=sys.stderr)
+        return int(getattr(e, "exit_status", INTERRUPTED))
     except Exception as e:  # only the declared user-facing errors; anything else re-raises
         code = exit_code_of(e)
         if code is None:

@@ -39,6 +39,7 @@ class DeviceLost(SessionError):
 
 
 PoseListener = Callable[[int, np.ndarray, np.ndarray], Any]
+PoseCheck = Callable[[int, np.ndarray], Any]  # (t_ns, measured pose)
 Log = Callable[[str], Any]
 
 
@@ -59,14 +60,21 @@ class TappedHexapod:
         self.driver = hexapod
         self.on_pose = on_pose
         self.target = np.zeros(6)
+        # the procedure's independent checks: `guard(pose)` sees every target before it is
+        # sent and raises to refuse it (rig.guards.DepthGuard); `pose_check(t_ns, pose)` sees
+        # every measured pose (rig.guards.IndentationCheck)
+        self.guard: Callable[[np.ndarray], Any] | None = None
+        self.pose_check: PoseCheck | None = None
 
     def move(self, target: PoseLike) -> None:
-        self.driver.move(target)
         axes = as_axes(target)
         t = self.target.copy()
         for i, ax in enumerate(AXES):
             if ax in axes:
                 t[i] = axes[ax]
+        if self.guard is not None:
+            self.guard(t)
+        self.driver.move(target)
         self.target = t
 
     def set_velocity(self, v: float, settle_s: float = 2.0) -> None:
@@ -81,8 +89,12 @@ class TappedHexapod:
         a = time.monotonic_ns()
         p = self.driver.position()
         b = time.monotonic_ns()
-        if self.on_pose is not None:
-            self.on_pose((a + b) // 2, np.asarray(tuple(p), float), self.target)
+        if self.on_pose is not None or self.pose_check is not None:
+            t_ns, pose = (a + b) // 2, np.asarray(tuple(p), float)
+            if self.on_pose is not None:
+                self.on_pose(t_ns, pose, self.target)
+            if self.pose_check is not None:
+                self.pose_check(t_ns, pose)
         return p
 
     # the rest of the driver's face, as it is

@@ -30,14 +30,17 @@ import numpy as np
 from drivers.hexapod.client import GcsError, HexapodConnectionLost
 from recorder.recorder import Recorder
 from recorder.writer import ExperimentWriter, check_free_space, expected_bytes
-from rig import safety
+from rig import contact, safety
 from rig import trajectory as tr
 from rig.config import Config
 from rig.devices import DeviceLost, RigDevices, SessionError
 from rig.fanout import StreamFanout
 from rig.geometry import ToolGeometry, surface_normal
+from rig.guards import DepthGuard, IndentationCheck
+from rig.motion import MotionTimeout, lease_mm, leased_move
 from rig.plan import ExperimentPlan
 from rig.protection import SafetyPath
+from rig.signal_stop import deferred, raise_pending
 
 Decide = Callable[[safety.Trip], "str | None"]
 Progress = Callable[[float, float, dict], Any]
@@ -63,6 +66,10 @@ class ExperimentResult:
 
 class Tripped(Exception):
     """The latch was set while the procedure was preparing a move."""
+
+
+class DepthRefused(Tripped):
+    """A MOV target past the surface window (rig.guards.DepthGuard): refused, latch set."""
 
 
 def check_space(cfg: Config, out_dir: Path, plan: ExperimentPlan, has_sensor: bool) -> None:
@@ -126,6 +133,43 @@ class Procedure:
         self.failure: str | None = None  # the device failure that ended the session
         self.interrupted = False
         self._surface_found = False
+        self._arm_guards()
+
+    def _arm_guards(self) -> None:
+        """The geometric and plausibility guards on every target and measured pose."""
+        sf = self.cfg["safety"]
+        limit = self.cfg["session"]["depth_max_mm"] + sf["surface_window_mm"]
+        self.depth_guard = DepthGuard(lambda pose: self.geometry.tip(pose), limit)
+        self.indentation = IndentationCheck(
+            sf["implausible_depth_mm"], sf["implausible_force_n"], sf["implausible_s"]
+        )
+        if self.reference_tip is not None:
+            self.depth_guard.set_surface(self.reference_tip, self.normal)
+        if hasattr(self.hexapod, "guard"):  # the session's TappedHexapod
+            self.hexapod.guard = self._guard_target
+            self.hexapod.pose_check = self._check_indentation
+
+    def _guard_target(self, target: np.ndarray) -> None:
+        detail = self.depth_guard.check(target)
+        if detail is not None:
+            self.latch.trip(safety.DEPTH_LIMIT, detail)
+            raise DepthRefused(detail)
+
+    def _check_indentation(self, t_ns: int, pose: np.ndarray) -> None:
+        """Deep past the found surface with no force: the reading is wrong (a re-zeroed box)."""
+        if not (self._surface_found and self.has_sensor) or self.latch.is_set():
+            return
+        tip = self.geometry.tip(pose)
+        depth = float((self.reference_tip - tip) @ self.normal)  # past the surface found
+        readings = self.safety.monitor.samples if self.safety.monitor is not None else 0
+        detail = self.indentation.update(t_ns, depth, self.fanout.last_force_n, readings)
+        if detail is not None:
+            self.latch.trip(safety.IMPLAUSIBLE_FORCE, detail, t_ns)
+
+    @property
+    def lever_mm(self) -> float:
+        """The tip's distance from the platform's pivot: a rotation's tip travel per radian."""
+        return float(np.linalg.norm(self.geometry.tip_platform))
 
     def reconfigure(self, cfg: Config, calibration: dict | None = None) -> None:
         """A calibrated config (rig.calibrate.steps.run_calibrations) before prepare(): the tool
@@ -135,23 +179,29 @@ class Procedure:
         self.normal = surface_normal(cfg["session"]["surface_tilt_deg"])
         if calibration:
             self.calibration = {**self.calibration, **calibration}
+        self._arm_guards()
 
     # ------------------------------------------------------------------ motion helpers
     def check_latch(self, what: str) -> None:
+        raise_pending()  # a signal held while a file closed ends the session here
         if self.latch.is_set():
             raise Tripped(what)
 
-    def move_and_wait(self, pose: Sequence[float], timeout_s: float = 60.0) -> None:
+    def move_and_wait(
+        self, pose: Sequence[float], timeout_s: float = 60.0, speed: float | None = None
+    ) -> np.ndarray:
+        """To `pose`, lease by lease (rig.motion) at `speed` (default: hexapod.max_velocity,
+        which the controller's VLS is then expected to be); the pose reached."""
+        speed = self.cfg["hexapod"]["max_velocity"] if speed is None else speed
         self.check_latch("move")
-        self.hexapod.move(list(map(float, pose)))
-        deadline = time.monotonic() + timeout_s
-        while True:
-            self.check_latch("move")
-            if all(self.hexapod.on_target().values()):
-                return
-            if time.monotonic() > deadline:
-                raise SessionError(f"hexapod did not reach {list(pose)} within {timeout_s} s")
-            time.sleep(0.01)
+        try:
+            return leased_move(
+                self.hexapod, list(map(float, pose)), lease=lease_mm(self.cfg["safety"], speed),
+                lever_mm=self.lever_mm, check=lambda: self.check_latch("move"),
+                timeout_s=timeout_s,
+            )  # fmt: skip
+        except MotionTimeout as e:
+            raise SessionError(str(e)) from e
 
     def _full_speed_unless_tripped(self) -> None:
         if not self.latch.is_set():
@@ -180,6 +230,7 @@ class Procedure:
         start[2] = s["surface_z_mm"]
         self.reference_tip = self.geometry.tip(start)
         self.normal = surface_normal(s["surface_tilt_deg"])
+        self.depth_guard.set_surface(self.reference_tip, self.normal)
         self.say(f"hexapod: moving {s['approach_height_mm']} mm above the expected surface")
 
     def surface_point(self, dx_mm: float, dy_mm: float) -> np.ndarray:
@@ -221,6 +272,7 @@ class Procedure:
         d = tip[:2] - self.reference_tip[:2]
         n = self.normal
         self.reference_tip[2] = tip[2] + (n[0] * d[0] + n[1] * d[1]) / n[2]
+        self.indentation.reset()
 
     def tare(self, pose: Sequence[float]) -> np.ndarray | None:
         """Bias out of contact: mean raw SI wrench minus the tool gravity at this pose."""
@@ -237,95 +289,14 @@ class Procedure:
         return bias
 
     def find_contact(
-        self,
-        above: np.ndarray,
-        orientation: Sequence[float],
-        threshold_n: float | None = None,
+        self, above: np.ndarray, orientation: Sequence[float], threshold_n: float | None = None
     ) -> np.ndarray:
         """Slow approach along the needle until the tip force passes the contact threshold
-        (session.contact_threshold_n, or `threshold_n`)."""
-        s = self.cfg["session"]
-        hx = self.hexapod
-        direction = self.geometry.needle_world(orientation)
-        if not self.has_sensor:
-            return self._contact_at_surface(above, direction)
-        travel, edge = self.search_travel(above, direction)
-        end = above.copy()
-        end[:3] += travel * direction
-        recent = self.fanout.recent_tips
-        recent.clear()
-        hx.set_velocity(s["approach_speed"])
-        try:
-            self.check_latch("approach")
-            hx.move(list(map(float, end)))
-            t_end = time.monotonic() + travel / s["approach_speed"] + 5.0
-            threshold = s["contact_threshold_n"] if threshold_n is None else threshold_n
-            while True:
-                self.check_latch("approach")
-                window = list(recent)
-                if len(window) >= recent.maxlen:
-                    if float(np.linalg.norm(np.mean(window, axis=0))) > threshold:
-                        hx.halt()
-                        break
-                if time.monotonic() > t_end or (
-                    not hx.is_moving() and time.monotonic() > t_end - 5.0
-                ):
-                    within = (
-                        f"{travel:.3f} mm, at the hexapod's workspace {edge}"
-                        if edge
-                        else f"session.max_approach_mm = {s['max_approach_mm']} mm"
-                    )
-                    raise SessionError(
-                        f"no contact within {within} (tip force stayed below "
-                        f"session.contact_threshold_n = {threshold} N)"
-                    )
-                time.sleep(0.002)
-            deadline = time.monotonic() + 5.0
-            while hx.is_moving() and time.monotonic() < deadline:
-                time.sleep(0.005)
-            contact = np.asarray(tuple(hx.position()), float)
-        finally:
-            self._full_speed_unless_tripped()
-        return contact
+        (session.contact_threshold_n, or `threshold_n`): rig.contact.find_contact."""
+        return contact.find_contact(self, above, orientation, threshold_n)
 
     def search_travel(self, above: np.ndarray, direction: np.ndarray) -> tuple[float, str]:
-        """How far the contact search may go along the needle: session.max_approach_mm, or less
-        where the workspace ends first (then also which limit), so that the search's one MOV is
-        never refused for a far end the tip would only reach without contact."""
-        travel, edge = float(self.cfg["session"]["max_approach_mm"]), ""
-        lo, hi = (np.asarray(tuple(p), float) for p in self.hexapod.limits())
-        for i, axis in enumerate("XYZ"):
-            d = float(direction[i])
-            if abs(d) < 1e-12:
-                continue
-            room = (above[i] - lo[i]) / -d if d < 0 else (hi[i] - above[i]) / d
-            room -= 1e-6  # stay inside the (inclusive) limit after rounding
-            if room < travel:
-                travel, edge = (
-                    room,
-                    f"{'min' if d < 0 else 'max'} {axis} = {lo[i] if d < 0 else hi[i]:g} mm",
-                )
-        if not travel > 0:
-            raise SessionError(
-                f"the contact search starts at the hexapod's workspace {edge}: no room to approach"
-            )
-        return travel, edge
-
-    def _contact_at_surface(self, above: np.ndarray, direction: np.ndarray) -> np.ndarray:
-        """No sensor, no search by force: the tip goes, slowly, to the configured surface."""
-        s = self.cfg["session"]
-        contact = above.copy()
-        contact[:3] += s["approach_height_mm"] * direction
-        self.hexapod.set_velocity(s["approach_speed"])
-        try:
-            self.move_and_wait(contact, s["approach_height_mm"] / s["approach_speed"] + 10.0)
-        finally:
-            self._full_speed_unless_tripped()
-        self.fanout.publish_event(
-            "contact",
-            f"no force sensor: contact taken at session.surface_z_mm = {s['surface_z_mm']:g} mm",
-        )
-        return np.asarray(tuple(self.hexapod.position()), float)
+        return contact.search_travel(self, above, direction)
 
     def trajectory(self, plan: ExperimentPlan, start: np.ndarray) -> tr.Trajectory:
         """The plan's motion from the contact pose, validated against the hexapod's limits."""
@@ -434,14 +405,18 @@ class Procedure:
                 worker.join(0.1)
                 if progress is not None:
                     progress(time.monotonic() - t0, plan.duration_s, self.live())
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:  # a signal: its watcher has sent the stop already
             self.interrupted = True
-            self.latch.trip(safety.OPERATOR, "Ctrl-C")
+            self.latch.trip(*safety.signal_trip(getattr(e, "name", "SIGINT")))
             worker.join(5.0)
         trace = box.get("trace")
         result.duration_s = time.monotonic() - t0
         status = "complete"
-        if trace is not None and trace.error is not None:
+        if (
+            trace is not None
+            and trace.error is not None
+            and not isinstance(trace.error, DepthRefused)
+        ):  # (a refused target has tripped the latch: a stop, below)
             status = self.device_failure(trace.error)
         elif self.latch.is_set():
             self._stop_again()  # a MOV may have raced the trip
@@ -505,8 +480,9 @@ class Procedure:
         result.peak_n = self.safety.peak_n
         if rec is None:
             return
-        rec.put_event(time.monotonic_ns(), "devices", json.dumps(self.devices.counters()))
-        counters = rec.close(status)
+        with deferred():  # a signal never cuts the file's closing short
+            rec.put_event(time.monotonic_ns(), "devices", json.dumps(self.devices.counters()))
+            counters = rec.close(status)
         result.counters = counters
         result.volumes = int(counters["volume"]["written"])
         result.wrenches = int(counters["wrench"]["written"])
@@ -526,6 +502,7 @@ class Procedure:
         if self.latch.is_set() or not self.prepared:
             return
         self.hexapod.set_velocity(self.cfg["hexapod"]["max_velocity"])
+        self.say(f"hexapod: retracting {self.cfg['session']['retract_mm']:g} mm along the needle")
         pos = np.asarray(tuple(self.hexapod.position()), float)
         up = -self.geometry.needle_world(pos[3:])
         pos[:3] += self.cfg["session"]["retract_mm"] * up
@@ -557,6 +534,7 @@ class Procedure:
         """After an experiment: retract (latch clear) or ask `decide` (latch set). A trip while
         backing out (a dead estimator's stream stays stale) leaves the latch set and ends the
         session stopped, not aborted. True to go on with the next experiment."""
+        raise_pending()
         try:
             if self.latch.is_set():
                 return self.handle_trip(decide)

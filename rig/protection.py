@@ -28,6 +28,7 @@ from recorder.transform import ForceChain
 from rig import bus, safety
 from rig.config import Config
 from rig.devices import RigDevices
+from rig.guards import BiasStepCheck
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Trip, Watchdog
 
 WrenchDownstream = Callable[[Any, Any, Any, float], Any]
@@ -86,6 +87,8 @@ class SafetyPath:
                 latch, s["force_limit_n"], chain, downstream=downstream, on_wrench=seen_wrench
             )
             monitor.armed = True
+            # the signature of a bias command to the box: the raw stream steps to zero
+            monitor.bias_check = BiasStepCheck(s["bias_step_n"], s["bias_band_n"])
             devices.sensor.add_listener(monitor)
             # repeated implausible sequence numbers: the records may not be the box's, a stop
             devices.sensor.add_fault_listener(monitor.on_stream_fault)

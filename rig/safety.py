@@ -31,6 +31,15 @@ STALE_ESTIMATE = "stale estimate stream"
 HEXAPOD_ERROR = "hexapod error"
 ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE)
 OPERATOR = "operator"
+SENSOR_REZEROED = "force sensor re-zeroed"  # a bias command reached the box (rig.guards)
+IMPLAUSIBLE_FORCE = "force implausible for the indentation"  # rig.guards.IndentationCheck
+DEPTH_LIMIT = "depth limit"  # a MOV past the surface window (rig.guards.DepthGuard)
+SIGNAL = "signal"  # SIGTERM, SIGHUP or SIGQUIT to the session (SIGINT is the operator's Ctrl-C)
+
+
+def signal_trip(name: str) -> tuple[str, str]:
+    """The cause and detail of a stop for a signal: Ctrl-C is the operator's, others are not."""
+    return (OPERATOR, "Ctrl-C (SIGINT)") if name == "SIGINT" else (SIGNAL, name)
 
 
 def _wait_until(done: Callable[[], bool], timeout: float) -> bool:
@@ -170,6 +179,7 @@ class ForceLimitMonitor:
         self.chain = chain
         self.downstream = downstream
         self.on_wrench = on_wrench
+        self.bias_check: Callable[[Any], bool] | None = None  # rig.guards.BiasStepCheck
         self.armed = True
         self.peak_n = 0.0
         self.samples = 0
@@ -213,6 +223,14 @@ class ForceLimitMonitor:
                     f"ft_sequence {sample.ft_sequence} (rdt_sequence {sample.rdt_sequence})",
                     sample.t_ns,
                 )
+        bias = self.bias_check
+        if bias is not None and bias(sample.wrench) and self.armed and not self.latch.is_set():
+            self.latch.trip(
+                SENSOR_REZEROED,
+                f"all six channels stepped to zero at ft_sequence {sample.ft_sequence}: a bias "
+                "command reached the box (from this host or another); the tare is void",
+                sample.t_ns,
+            )
         self.samples += 1
         if f > self.peak_n:
             self.peak_n = f

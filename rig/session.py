@@ -40,6 +40,7 @@ from rig.geometry import ToolGeometry, rotation
 from rig.plan import ExperimentPlan, plan_experiments, to_max_depth
 from rig.procedure import ExperimentResult, Procedure, Tripped, check_space, describe
 from rig.protection import SafetyPath
+from rig.signal_stop import SessionSignal, deferred
 
 __all__ = [
     "DeviceLost", "EstimatorChild", "ExperimentResult", "MockChild", "Session", "SessionError",
@@ -195,6 +196,16 @@ class Session:
             out += self.devices.failures
         return out
 
+    def stop_for_signal(self, name: str) -> None:
+        """A signal's stop, from the signal watcher's thread: the latch's trip (#24 first, then
+        the stop event in the file), or #24 again when the latch is already set, or #24 alone
+        while the safety path is not assembled yet. Before the hexapod is open nothing moves."""
+        if self.latch is not None:
+            if self.latch.trip(*safety.signal_trip(name)):
+                return
+        if self.hexapod is not None:
+            self.hexapod.stop_now()
+
     # ------------------------------------------------------------------ output
     def say(self, text: str) -> None:
         if self.console is not None:
@@ -308,11 +319,12 @@ class Session:
                     for p in self.plans[i + 1 :]:
                         self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
                     break
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:
             self._interrupted = True
+            name = e.name if isinstance(e, SessionSignal) else "SIGINT"
             if self.latch is not None:
-                self.latch.trip(safety.OPERATOR, "Ctrl-C")
-            self._abort_open("stopped: operator")
+                self.latch.trip(*safety.signal_trip(name))
+            self._abort_open((self.latch and self.latch.status) or "stopped: operator")
         except Exception as e:
             self._failure = self.failure or f"{type(e).__name__}: {e}"
             if self.latch is not None:
@@ -339,10 +351,11 @@ class Session:
         self.fanout.publish_event("end", f"experiment {result.index}: {result.status}{where}")
 
     def close(self) -> None:
-        if self.safety is not None:
-            self.safety.close()
-        if self.devices is not None:
-            self.devices.close()
+        with deferred():  # a signal now is raised once the devices are closed
+            if self.safety is not None:
+                self.safety.close()
+            if self.devices is not None:
+                self.devices.close()
 
 
 def _is_hexapod(e: BaseException) -> bool:

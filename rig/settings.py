@@ -364,6 +364,39 @@ class Safety(SectionBase):
         12, "with estimate_stop: no estimate for this many OCT periods: stop", "periods",
         between(2, 100000),
     )  # fmt: skip
+    # Guards independent of the force reading (docs/threat-model.md, "Defence in depth").
+    motion_lease_mm: float = setting(
+        0.3, "approach, contact search and retract stream MOV targets no further than this "
+        "ahead of the measured pose (tip travel): a session killed mid-move leaves this to go",
+        "mm", positive(5),
+    )  # fmt: skip
+    motion_lease_s: float = setting(
+        0.1, "nor further ahead than this long at the move's speed (the shorter lease holds)",
+        "s", positive(5),
+    )  # fmt: skip
+    surface_window_mm: float = setting(
+        1.0, "the contact search ends this far past the expected surface (session.surface_z_mm), "
+        "and no MOV puts the tip deeper than session.depth_max_mm plus this past it, whatever "
+        "the force says",
+        "mm", positive(20),
+    )  # fmt: skip
+    implausible_depth_mm: float = setting(
+        1.0, "the tip this far past the found surface with a tip force below "
+        "implausible_force_n for implausible_s: a stop (the force cannot be believed)",
+        "mm", positive(20),
+    )  # fmt: skip
+    implausible_force_n: float = setting(
+        0.02, "see implausible_depth_mm", "N", positive(10)
+    )  # fmt: skip
+    implausible_s: float = setting(0.3, "see implausible_depth_mm", "s", positive(10))
+    bias_step_n: float = setting(
+        0.05, "a record whose six channels all fall inside bias_band_n of zero, the record "
+        "after one of at least this force: the box was re-zeroed by someone, a stop",
+        "N", positive(10),
+    )  # fmt: skip
+    bias_band_n: float = setting(
+        0.015, "see bias_step_n (torques: this x 0.1 m)", "N", positive(1)
+    )  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)

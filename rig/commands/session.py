@@ -19,7 +19,9 @@ import argparse
 import errno
 import json
 import os
+import signal
 import sys
+import tempfile
 import threading
 from pathlib import Path
 
@@ -41,6 +43,7 @@ from rig.devices import RigDevices, SessionError
 from rig.plan import ExperimentPlan
 from rig.procedure import ExperimentResult
 from rig.session import Session, SessionOptions, load_config, make_plans, session_id_now
+from rig.signal_stop import SignalStop, deferred
 
 
 class LslStartError(SessionError):
@@ -78,6 +81,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--session-id", help="folder name under DIR (default: UTC time of the start)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the experiment files of an earlier run with the same --session-id",
+    )
     parser.add_argument(
         "--estimate",
         type=Path,
@@ -125,6 +133,39 @@ def writable_folder(path: Path, flag: str) -> None:
         raise NotADirectoryError(errno.ENOTDIR, f"not a directory ({flag} {path})", str(probe))
     if not os.access(probe, os.W_OK | os.X_OK):
         raise PermissionError(errno.EACCES, f"cannot write here ({flag} {path})", str(probe))
+    try:  # access() says yes to root everywhere, /proc and read-only mounts included: try it
+        tempfile.TemporaryFile(dir=probe).close()
+    except OSError as e:
+        raise PermissionError(
+            e.errno or errno.EACCES, f"cannot write here ({flag} {path}: {e.strerror})", str(probe)
+        ) from e
+
+
+MAX_EXPERIMENTS = 10_000  # a session's plans are drawn up front: bounded
+MAX_DURATION_S = 3600.0  # one experiment's trajectory (one hour of 100 Hz targets)
+
+
+def check_run_size(experiments: int, duration_s: float) -> None:
+    """--experiments and --duration within their bounds (UsageError naming the value)."""
+    if not 1 <= experiments <= MAX_EXPERIMENTS:
+        raise UsageError(f"--experiments {experiments}: must be between 1 and {MAX_EXPERIMENTS}")
+    if not 0 < duration_s <= MAX_DURATION_S:  # (inf and nan fail this too)
+        raise UsageError(f"--duration {duration_s:g}: must be > 0 and <= {MAX_DURATION_S:g} s")
+
+
+def check_session_folder(out: Path, session_id: str | None, overwrite: bool) -> None:
+    """A --session-id whose folder already holds experiment files is refused (exit 2): a second
+    run would replace the first run's files. --overwrite says that is meant."""
+    if session_id is None or overwrite:
+        return
+    folder = Path(out) / session_id
+    found = sorted(p.name for p in folder.glob("exp-*.h5")) if folder.is_dir() else []
+    if found:
+        raise UsageError(
+            f"--session-id {session_id}: {folder} already holds {len(found)} experiment "
+            f"file(s) ({', '.join(found[:3])}{', ...' if len(found) > 3 else ''}); choose "
+            "another --session-id, or --overwrite to replace them"
+        )
 
 
 def writable_file(path: Path, flag: str) -> None:
@@ -136,6 +177,8 @@ def writable_file(path: Path, flag: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_run_size(args.experiments, args.duration)
+    check_session_folder(args.out, args.session_id, args.overwrite)
     if args.truth is not None and not args.mock:
         raise UsageError("--truth needs --mock (a real rig has no truth file)")
     if args.demo_stop and not args.mock:
@@ -345,8 +388,14 @@ class _LslBeside:
 
 
 def run_session(opts: SessionOptions) -> int:
-    """`rig session`: children, bus, display, the Session, the summary; the exit status."""
+    """`rig session`: children, bus, display, the Session, the summary; the exit status
+    (128 + the signal's number for a session ended by SIGINT, SIGTERM, SIGHUP or SIGQUIT)."""
     console = Console(stderr=False, highlight=False, soft_wrap=True)
+    with SignalStop(say=lambda text: console.print(text, markup=False)) as guard:
+        return _run_session(opts, console, guard)
+
+
+def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> int:
     try:
         cfg = load_config(opts)
         plans = make_plans(cfg, opts)
@@ -422,6 +471,7 @@ def run_session(opts: SessionOptions) -> int:
             on_connected=None if lsl is None else lambda s: lsl.start(s, publisher),
             calibrate=opts.calibrate,
         )  # fmt: skip
+        guard.stop = session.stop_for_signal  # from here on a signal trips the session's latch
         if control is not None:
             control.get_latch = lambda: session.latch  # the display's STOP: the session's latch
         limit = cfg["safety"]["force_limit_n"]
@@ -446,38 +496,43 @@ def run_session(opts: SessionOptions) -> int:
     except SessionError as e:
         failure = str(e)
     finally:
-        if display is not None:
-            try:
-                display.close()
-            except Exception as e:  # counted and reported below
-                failures.append(f"display close: {type(e).__name__}: {e}")
-        if control is not None:
-            control.close()
-            refused = {k: v for k, v in control.refused.items() if v}
-            if refused:
-                failures.append(
-                    f"control: requests refused {refused} (last: {control.last_refusal})"
-                )
-        if lsl is not None:
-            lsl.close()
-        if estimator is not None:
-            estimator.close()
-            failures += estimator.failures
-        if publisher is not None:
-            publisher.close()
-        if mock is not None:
-            mock.close()
-            failures += mock.failures
+        with deferred():  # a signal now must not cut the children's and files' closing short
+            if display is not None:
+                try:
+                    display.close()
+                except Exception as e:  # counted and reported below
+                    failures.append(f"display close: {type(e).__name__}: {e}")
+            if control is not None:
+                control.close()
+                refused = {k: v for k, v in control.refused.items() if v}
+                if refused:
+                    failures.append(
+                        f"control: requests refused {refused} (last: {control.last_refusal})"
+                    )
+            if lsl is not None:
+                lsl.close()
+            if estimator is not None:
+                estimator.close()
+                failures += estimator.failures
+            if publisher is not None:
+                publisher.close()
+            if mock is not None:
+                mock.close()
+                failures += mock.failures
     if lsl_error is not None:
         report_failures(console, failures)
         console.print(f"rig session: refused before any motion: {lsl_error}", markup=False)
         return LslStartError.exit_code
-    return _report(console, opts, cfg, out_dir, results, failures, failure, interrupted)
+    with deferred():  # a signal during the summary: the exit status says so below
+        rc = _report(
+            console, opts, cfg, out_dir, results, failures, failure, interrupted, guard.signum
+        )
+    return guard.exit_status if rc == 0 and guard.signum is not None else rc
 
 
 def _report(console: Console, opts: SessionOptions, cfg, out_dir: Path,
             results: list[ExperimentResult], failures: list[str], failure: str | None,
-            interrupted: bool) -> int:  # fmt: skip
+            interrupted: bool, signum: int | None = None) -> int:  # fmt: skip
     if results:
         console.print(summary_table(results, cfg["safety"]["force_limit_n"]))
     report_limit(console, results, cfg["safety"]["force_limit_n"], cfg["session"]["force_sensor"])
@@ -496,7 +551,12 @@ def _report(console: Console, opts: SessionOptions, cfg, out_dir: Path,
     if failure:
         console.print(f"[bold red]session aborted[/]: {failure}")
         return 1
-    if interrupted:
+    if signum not in (None, signal.SIGINT):
+        console.print(
+            f"[bold red]session ended by {signal.Signals(signum).name}[/]: hexapod stopped"
+        )
+        return 128 + signum
+    if interrupted or signum is not None:
         console.print("[bold red]session interrupted by the operator[/]: hexapod stopped")
         return 130
     return 0

@@ -1,0 +1,148 @@
+"""Guards that do not trust the force reading: geometry, plausibility and the box's zero.
+
+The force limit (rig.safety.ForceLimitMonitor) protects the tissue only while the force reading
+is right. Anyone who reaches the Net F/T box can re-zero it (an RDT bias command, or READFT with
+its bias bit), and a zeroed sensor reads no force at any depth. These checks back the limit up
+with what is known without the sensor:
+
+- `BiasStepCheck`: the signature of a box bias in the raw record stream: all six channels fall
+  to within noise of zero in one record, from a reading that was not. Raw readings carry the
+  tool's weight and the sensor's own offsets, so no real push or release does that.
+- `IndentationCheck`: the tip measured well past the found surface while the tip force stays
+  near zero for a while: the force cannot be right.
+- `DepthGuard`: no MOV puts the tip deeper past the surface than the deepest experiment plus a
+  window, whatever the force says (the trajectory, the contact search and a retract alike).
+
+Each is cheap enough for its caller's thread: the bias check runs on every record in the force
+receive thread, the others on each commanded target or measured pose.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+TORQUE_LEVER_M = 0.1  # the bias band for torques: the force band at this lever
+
+
+class BiasStepCheck:
+    """True for the record at which the raw stream steps to zero on all six channels."""
+
+    __slots__ = ("step_sq", "band_n", "band_nm", "prev_sq", "count")
+
+    def __init__(self, step_n: float, band_n: float):
+        self.step_sq = float(step_n) ** 2
+        self.band_n = float(band_n)
+        self.band_nm = float(band_n) * TORQUE_LEVER_M
+        self.prev_sq = 0.0
+        self.count = 0  # steps seen
+
+    def __call__(self, wrench: Sequence[float]) -> bool:
+        fx, fy, fz, tx, ty, tz = (float(v) for v in wrench)
+        b, bt = self.band_n, self.band_nm
+        zeroed = (abs(fx) < b and abs(fy) < b and abs(fz) < b
+                  and abs(tx) < bt and abs(ty) < bt and abs(tz) < bt)  # fmt: skip
+        stepped = zeroed and self.prev_sq >= self.step_sq  # NaN: never zeroed, never a step
+        self.prev_sq = fx * fx + fy * fy + fz * fz
+        if stepped:
+            self.count += 1
+        return stepped
+
+
+class IndentationCheck:
+    """The tip deeper than `depth_mm` past the found surface for `hold_s`, with a tip force that
+    does not answer the indentation: implausible. Two signatures, over that window:
+
+    - the force stays below `floor_n` throughout (a sensor zeroed once, at rest);
+    - the tip travels at least TRAVEL_MM deeper or shallower while the force changes by less
+      than `floor_n` (a sensor re-zeroed again and again reads a constant: its old tare's
+      offset, which can look like a real force). Any tissue this rig pushes answers 0.3 mm of
+      travel at 1 mm depth with tens of mN.
+
+    Only fresh force readings count: a pose sampled while the wrench stream has not moved on
+    (a stall, judged by the stale-stream watchdog) restarts the window. update() returns the
+    detail of a trip, else None."""
+
+    TRAVEL_MM = 0.3
+
+    def __init__(self, depth_mm: float, floor_n: float, hold_s: float):
+        self.depth_mm = float(depth_mm)
+        self.floor_n = float(floor_n)
+        self.hold_ns = int(float(hold_s) * 1e9)
+        self._window: list[tuple[int, float, float]] = []  # (t_ns, depth, force), all deep
+        self._last_reading = -1
+        self.count = 0
+
+    def reset(self) -> None:
+        self._window.clear()
+
+    def update(self, t_ns: int, depth_mm: float, force_n: float, reading: int) -> str | None:
+        """`reading`: the count of force readings so far (unchanged: the force is stale)."""
+        fresh, self._last_reading = reading != self._last_reading, reading
+        if not (depth_mm > self.depth_mm) or not fresh:
+            self._window.clear()
+            return None
+        force = force_n if force_n == force_n else 0.0  # NaN: no force (the limit trips on it)
+        w = self._window
+        w.append((int(t_ns), float(depth_mm), float(force)))
+        while len(w) > 2 and w[-1][0] - w[1][0] >= self.hold_ns:
+            w.pop(0)  # keep just over hold_s
+        held = w[-1][0] - w[0][0]
+        if held < self.hold_ns:
+            return None
+        depths, forces = [d for _, d, _ in w], [f for _, _, f in w]
+        travel, swing = max(depths) - min(depths), max(forces) - min(forces)
+        if max(forces) < self.floor_n:
+            why = f"|F_tip| below {self.floor_n:g} N"
+        elif travel >= self.TRAVEL_MM and swing < self.floor_n:
+            why = (f"|F_tip| changing by {swing:.4f} N < {self.floor_n:g} N while the tip "
+                   f"travelled {travel:.3f} mm")  # fmt: skip
+        else:
+            return None
+        self.count += 1
+        self._window.clear()
+        return (
+            f"tip {depth_mm:.3f} mm past the surface, {why} for {held / 1e9:.2f} s "
+            f"(safety.implausible_depth_mm = {self.depth_mm:g} mm): the force reading "
+            "cannot be right (a re-zeroed or failing sensor)"
+        )
+
+
+class DepthGuard:
+    """Refuses a commanded pose whose tip lies deeper than `limit_mm` past the surface plane
+    (a point on it and its upward normal): the expected surface, from the configuration or
+    `rig calibrate surface`, never the one a contact found (a re-zeroed sensor finds it late)."""
+
+    def __init__(self, tip_of: Callable[[Sequence[float]], np.ndarray], limit_mm: float):
+        self.tip_of = tip_of
+        self.limit_mm = float(limit_mm)
+        self.point: np.ndarray | None = None
+        self.normal = np.array([0.0, 0.0, 1.0])
+        self.refused = 0
+
+    def set_surface(self, point: Sequence[float], normal: Sequence[float]) -> None:
+        self.point = np.asarray(point, float).copy()
+        n = np.asarray(normal, float)
+        self.normal = n / np.linalg.norm(n)
+
+    def depth_mm(self, pose: Sequence[float]) -> float:
+        """How far the pose's tip lies below the surface plane, along its normal (< 0: above)."""
+        if self.point is None:
+            return float("-inf")
+        return float((self.point - self.tip_of(pose)) @ self.normal)
+
+    def check(self, pose: Any) -> str | None:
+        """The refusal's detail for a pose past the limit (or not a finite pose), else None."""
+        p = np.asarray(pose, float)
+        if p.shape != (6,) or not np.all(np.isfinite(p)):
+            self.refused += 1
+            return f"target {list(np.ravel(p))} is not six finite numbers"
+        d = self.depth_mm(p)
+        if not d <= self.limit_mm:
+            self.refused += 1
+            return (f"target {np.round(p, 4).tolist()} puts the tip {d:.3f} mm past the surface "
+                    f"(limit {self.limit_mm:g} mm: session.depth_max_mm + "
+                    "safety.surface_window_mm)")  # fmt: skip
+        return None

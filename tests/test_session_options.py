@@ -1,0 +1,44 @@
+"""`rig session` refuses, before anything connects, what it cannot run as asked (exit 2 or 3)."""
+
+from __future__ import annotations
+
+import pytest
+
+from rig import cli
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "inf"], "--duration inf: must be > 0 and <= 3600 s"),
+        (["--duration", "nan"], "--duration nan: must be > 0"),
+        (["--duration", "0"], "--duration 0: must be > 0"),
+        (["--experiments", "100000000"], "--experiments 100000000: must be between 1 and 10000"),
+        (["--experiments", "0"], "--experiments 0: must be between 1"),
+    ],
+)
+def test_an_unbounded_duration_or_experiment_count_is_a_usage_error(args, message, capsys):
+    assert cli.main(["session", "--mock", *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_the_same_session_id_twice_is_refused_unless_overwrite_is_asked(tmp_path, capsys):
+    folder = tmp_path / "runs" / "s1"
+    folder.mkdir(parents=True)
+    (folder / "exp-000.h5").write_bytes(b"an earlier run's file")
+    args = ["session", "--mock", "--out", str(tmp_path / "runs"), "--session-id", "s1"]
+    assert cli.main([*args, "--duration", "inf"]) == 2  # (the size check comes first)
+    capsys.readouterr()
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "already holds 1 experiment file(s) (exp-000.h5)" in err and "--overwrite" in err
+    assert (folder / "exp-000.h5").read_bytes() == b"an earlier run's file"
+    from rig.commands.session import check_session_folder
+
+    check_session_folder(tmp_path / "runs", "s1", overwrite=True)  # asked for: no refusal
+    check_session_folder(tmp_path / "runs", "s2", overwrite=False)  # a new folder
+
+
+def test_a_truth_file_where_nothing_can_be_written_is_a_bad_path(capsys):
+    assert cli.main(["session", "--mock", "--truth", "/proc/x.h5"]) == 3
+    assert "/proc" in capsys.readouterr().err
