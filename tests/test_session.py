@@ -346,16 +346,36 @@ def test_no_contact_before_the_workspace_floor_refuses_naming_the_limit_and_neve
     tmp_path,
 ):
     rig = ChildMockRig(tmp_path, mock={"surface_z_mm": -17.0})  # below the floor: unreachable
+    wide = {"safety": {"surface_window_mm": 10.0}}  # the floor, not the window, ends the search
     try:
         with pytest.raises(
             SessionError,
             match=r"no contact within 4\.\d+ mm, at the hexapod's workspace min Z = -16 mm",
         ):
             run_session(
-                rig, tmp_path / "s", duration_s=1.0, overrides=merged(FAST, NO_LIMIT, FLOOR)
+                rig, tmp_path / "s", duration_s=1.0, overrides=merged(FAST, NO_LIMIT, FLOOR, wide)
             )
     finally:
         rig.close()
     movs = [c for c in open_truth(rig.truth_path)["hexapod/command"] if c.startswith("MOV")]
     zs = [float(c.split(" Z ")[1].split()[0]) for c in movs if " Z " in c]
     assert zs and min(zs) >= -16.0  # the search went to the floor, and no command past it
+
+
+def test_a_surface_deeper_than_the_window_is_refused_and_no_target_goes_past_the_window(tmp_path):
+    """The geometric guard: 1.5 mm deeper than expected, past the 1 mm window: the search ends
+    there (it ran on to session.max_approach_mm, 8 mm, before) and says which limit ended it."""
+    rig = ChildMockRig(tmp_path, mock={"surface_z_mm": -13.5})
+    try:
+        with pytest.raises(
+            SessionError,
+            match=r"no contact within 1\.3\d+ mm, safety\.surface_window_mm = 1 mm past the "
+            r"expected surface \(session\.surface_z_mm = -12 mm\)",
+        ):
+            run_session(rig, tmp_path / "s", duration_s=1.0, overrides=merged(FAST, NO_LIMIT))
+    finally:
+        rig.close()
+    movs = [c for c in open_truth(rig.truth_path)["hexapod/command"] if c.startswith("MOV")]
+    zs = [float(c.split(" Z ")[1].split()[0]) for c in movs if " Z " in c]
+    # platform Z is where the tip touches at session.surface_z_mm (-12): never past the window
+    assert zs and min(zs) >= -12.0 - 1.0 - 0.05, min(zs)
