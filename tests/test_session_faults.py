@@ -176,7 +176,11 @@ def test_a_disk_filling_up_mid_experiment_stops_motion_and_closes_the_file_sayin
     """The issue: on a 60 MB disk #24 was sent, then the session segfaulted (rc -11), leaving
     the file at `recording`. Here another writer fills a 32 MB tmpfs while the session records
     (without a mount: RLIMIT_FSIZE makes the session's own writes fail, EFBIG)."""
-    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, SMALL_OCT)
+    # PATIENT: the subject is the write error's stop. At the default watchdogs (100 ms without
+    # a wrench) a loaded host trips a stale-wrench stop first (104-120 ms, 3 runs of 3 beside a
+    # busy suite); the file's close then meets the full disk, and its error event (stamped when
+    # that write failed) comes after both #24s (0.53 s in CI, 1.13 s here): nothing to stop
+    cfg = write_config(tmp_path / "rig.toml", mock_rig.endpoints, NO_LIMIT, PATIENT, SMALL_OCT)
     disk = tmp_path / "disk"
     log = tmp_path / "session.log"
     with small_filesystem(disk, 32) as mounted:
@@ -214,22 +218,32 @@ def test_a_disk_filling_up_mid_experiment_stops_motion_and_closes_the_file_sayin
         status = f"aborted: write error: {reason}"
         assert code == 1, text  # non-zero, and no signal (the issue: -11)
         assert f"session aborted: write error on {path}: motion stopped; " in text
+        # the stop the session reports is the write error's (not an earlier trip of another
+        # cause, after which the disk's failure has no motion left to stop)
+        stops_said = re.findall(r"^STOP: (.*)$", text, re.MULTILINE)
+        assert stops_said and stops_said[0].startswith("write error: "), text
         if mounted:
             assert f"file closed with status {status!r}, keeping " in text
             with h5py.File(path, "r") as f:  # closed: plain h5py opens it
                 assert f.attrs["status"] == status
+        mock_rig.truth.flush()
+        truth = open_truth(mock_rig.truth_path)
+        sent_all = truth["oct/frame_index"]
         with open_experiment(path) as e:
             assert e.status == status
             fi = e["oct/frame_index"]
-            assert np.all(np.diff(fi) == 1) and fi[: len(seen)].tolist() == seen
+            # no hole in what the file keeps: exactly the frames the OCT mock sent from its first
+            # volume to its last (on a loaded host the mock's sender, 0.5 s behind, skips frames
+            # itself: gaps of 1-10 frames it never sent, none of them lost by the stack)
+            assert np.array_equal(fi, sent_all[(sent_all >= fi[0]) & (sent_all <= fi[-1])])
+            assert fi[: len(seen)].tolist() == seen
             assert np.array_equal(e.volume(len(seen) - 1), last_seen)
             t_err, kind, detail = e.events[-1]
             assert kind == "error" and reason in detail
             assert e.n_wrench > 5 * len(seen) and e.n_labels >= e.n_volumes - 1  # may trail one
-        mock_rig.truth.flush()
-        truth = open_truth(mock_rig.truth_path)
         cmds, t = truth["hexapod/command"], truth["hexapod/t_recv_ns"]
         stops = t[cmds == "#24"]
+        print(f"#24 at {[round((int(x) - int(t_err)) / 1e6, 1) for x in stops]} ms from the error")
         assert np.any((stops >= t_err) & (stops < t_err + 1_000_000_000)), "no #24 after the error"
         # every volume the OCT sent more than a flush (0.5 s, + transport) before the error is kept
         sent = truth["oct/frame_index"][
