@@ -10,7 +10,9 @@ file about once a second. `close(status)` writes everything already received, th
 Counters per stream: received (accepted by put), dropped (queue full or after close), written,
 rejected (bad input the writer refused, recorded as an `error` event), gaps (missing counter
 values seen in what was received: Net F/T `rdt_sequence`, OCT frame index, the estimator's `seq`),
-gap_events; labels: valid, invalid.
+gap_events; labels: valid, invalid, repeated (of the invalid: volumes whose payload repeats the
+one before it, `repeated` > 0 on a drivers.oct.stream.StreamVolume: a frozen picture does not
+show the force at its time, so its label is NaN and not valid, however good the wrench stream).
 
     Recorder(writer, *, wrench_period_ns=2_000_000, queue_size=4096, label_latency_ns=50_000_000,
              on_error=None)
@@ -44,6 +46,7 @@ from recorder.sync import Labeler
 from recorder.writer import ExperimentWriter, WriteError, WriterError, check_int
 
 MAX_GAP_EVENTS = 100  # per stream; further gaps are only counted
+_NAN3 = np.full(3, np.nan, np.float32)  # the vector of a label that is not valid
 
 
 class Recorder:
@@ -69,7 +72,7 @@ class Recorder:
         }
         for s in ("volume", "wrench", "estimate"):
             self._counts[s].update(gaps=0, gap_events=0)
-        self._labels = {"valid": 0, "invalid": 0}
+        self._labels = {"valid": 0, "invalid": 0, "repeated": 0}
         self._last_seq: dict[str, int | None] = {"volume": None, "wrench": None, "estimate": None}
         self._labeler = Labeler(wrench_period_ns, latency_ns=label_latency_ns)
         self._wake = threading.Event()
@@ -221,6 +224,9 @@ class Recorder:
             self._write_event(t_ns, kind, detail)
         ready = self._labeler.ready(now_ns) if now_ns is not None else self._labeler.finish()
         for v, mag, vec, valid in ready:
+            if getattr(v, "repeated", 0):  # only a StreamVolume says so; others never repeat
+                mag, vec, valid = float("nan"), _NAN3, False
+                self._labels["repeated"] += 1
             w.append_volume(v.frame_index, v.t_ns, v.t_recv_ns, v.data)
             w.append_label(mag, vec, valid)
             self._count("volume", "written")

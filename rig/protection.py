@@ -10,6 +10,7 @@
   processed wrench after the check (recording, publishing), so it never delays the stop;
 - the `Watchdog` over the wrench and volume streams (the volume listener is registered on the
   grabber here, before any other), and over the estimate stream once one arrives;
+- `FrozenPicture` over the volumes' repeated payloads: a stop where estimates protect;
 - the `EstimateMonitor` for estimates and predictions; `listen_bus(endpoint)` feeds it from the
   estimator's endpoint, where a `stop` event from anyone else is an operator stop.
 
@@ -34,6 +35,36 @@ from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Trip, Watc
 WrenchDownstream = Callable[[Any, Any, Any, float], Any]
 
 
+class FrozenPicture:
+    """A volume listener: a picture frozen as long as a stale stream is a stale picture.
+
+    A stream that repeats one payload under fresh headers never goes silent, so the stale-volume
+    watchdog never sees it, while every estimate made from it shows a needle that does not move.
+    A run of more than `max_run` volumes repeating one payload (`repeated`, drivers.oct.stream;
+    the session passes `[safety] volume_stale_periods`: as long as a silence the watchdog stops
+    for) trips FROZEN_VOLUME when `stop` (estimates protect the session: with `--no-sensor` they
+    are its only protection). Without it the force sensor protects: the repeats are counted by
+    the grabber and their labels marked not valid by the recorder, and nothing stops here.
+    """
+
+    def __init__(self, latch: StopLatch, max_run: int, stop: bool):
+        self.latch, self.max_run, self.stop = latch, int(max_run), bool(stop)
+        self.longest_run = 0
+
+    def __call__(self, vol: Any) -> None:
+        run = getattr(vol, "repeated", 0)  # other sources' volumes never repeat
+        if run > self.longest_run:
+            self.longest_run = run
+        if run > self.max_run and self.stop and not self.latch.is_set():
+            self.latch.trip(
+                safety.FROZEN_VOLUME,
+                f"frame_index {vol.frame_index}: {run} volumes in a row repeat one payload (more "
+                f"than volume_stale_periods = {self.max_run}): the estimates see a picture that "
+                "does not move",
+                vol.t_recv_ns,
+            )
+
+
 class SafetyPath:
     """The latch, the force monitor, the watchdog and the estimate monitor of one rig."""
 
@@ -52,6 +83,7 @@ class SafetyPath:
         self.monitor = monitor
         self.chain = chain
         self.log = log or (lambda text: None)
+        self.frozen: FrozenPicture | None = None  # assemble() watches the volumes' repeats
         self._closing = threading.Event()
         self._bus_thread: threading.Thread | None = None
 
@@ -103,7 +135,11 @@ class SafetyPath:
             stale_stop=s["estimate_stop"],
             downstream=on_estimate,
         )
-        return cls(latch, watchdog, estimates, monitor, chain, log)
+        frozen = FrozenPicture(latch, s["volume_stale_periods"], stop=estimates.enabled)
+        devices.oct.add_listener(frozen)
+        path = cls(latch, watchdog, estimates, monitor, chain, log)
+        path.frozen = frozen
+        return path
 
     # ------------------------------------------------------------------ the bus
     def listen_bus(self, endpoint: str, own_src: str | None = None) -> bool:

@@ -27,6 +27,7 @@ PREDICT_LIMIT = "predicted force limit"
 STALE_WRENCH = "stale wrench stream"
 WRENCH_FAULT = "wrench stream fault"  # repeated implausible sequence numbers from the force sensor
 STALE_VOLUME = "stale volume stream"
+FROZEN_VOLUME = "frozen volume stream"  # one payload repeated (rig.protection.FrozenPicture)
 STALE_ESTIMATE = "stale estimate stream"
 HEXAPOD_ERROR = "hexapod error"
 ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE)

@@ -286,3 +286,63 @@ def test_a_device_clock_that_was_set_is_followed_after_three_frames():
     assert g.counters["clock_faults"] == 3 and g.counters["clock_resyncs"] == 1  # 5, 6, 7
     assert all(abs(v.t_ns - v.t_recv_ns) < 1_000_000_000 for v in vols)
     assert [v.t_device_ns for v in vols] == [td for _, td in frames]  # as the device sent them
+
+
+def _sent(payloads: list[np.ndarray], shape=(4, 4, 8)) -> tuple[list, StreamGrabber]:
+    """The grabber's volumes for frames 0..n-1 carrying these payloads under fresh headers."""
+    peer = FakeOCT([encode_frame(i, i * PERIOD, p) for i, p in enumerate(payloads)])
+    g = StreamGrabber(peer.url, shape=shape)
+    try:
+        g.start()
+        vols = get_frames(g, len(payloads), 10)
+    finally:
+        g.close()
+        peer.close()
+    assert [v.frame_index for v in vols] == list(range(len(payloads)))
+    return vols, g
+
+
+def test_one_payload_under_fresh_headers_is_counted_and_flagged_run_by_run():
+    """Frames 3..7 carry frame 2's payload and 9..10 frame 8's: every header and CRC is good,
+    only the payloads repeat (issue #21: 365 of 482 identical volumes went unnoticed)."""
+    source = {3: 2, 4: 2, 5: 2, 6: 2, 7: 2, 9: 8, 10: 8}
+    vols, g = _sent([volume(source.get(i, i), (4, 4, 8)) for i in range(12)])
+    assert [v.repeated for v in vols] == [0, 0, 0, 1, 2, 3, 4, 5, 0, 1, 2, 0]
+    assert g.counters["repeated"] == 7 and g.counters["corrupted"] == 0
+    runs = [d for _, k, d in g.events if k == "repeated"]
+    assert len(runs) == 4  # each run's start and end
+    assert "frame_index 3 repeats the payload of frame_index 2" in runs[0]
+    assert "frame_index 8: a fresh payload after 5 repeats" in runs[1]
+
+
+def crc_twin(payload: bytes) -> bytes:
+    """Another payload of the same length and CRC32. CRC32 is affine over GF(2), so flipping a
+    set of bits changes it by a linear map of the flips: 64 bits into 32 have a kernel."""
+    n = len(payload)
+    zero = zlib.crc32(bytes(n))
+    basis: dict[int, tuple[int, int]] = {}  # leading bit -> (CRC change, flipped bits)
+    for j in range(64):
+        d = bytearray(n)
+        d[n - 8 + j // 8] = 1 << (j % 8)
+        s, m = zlib.crc32(d) ^ zero, 1 << j
+        while s:
+            top = s.bit_length() - 1
+            if top not in basis:
+                basis[top] = (s, m)
+                break
+            s, m = s ^ basis[top][0], m ^ basis[top][1]
+        else:  # these flips leave the CRC as it is
+            tail = bytes(a ^ b for a, b in zip(payload[-8:], m.to_bytes(8, "little"), strict=True))
+            return payload[:-8] + tail
+    raise AssertionError("64 bit flips always hold a dependency")
+
+
+def test_a_payload_that_only_shares_the_previous_ones_crc_is_not_a_repeat():
+    """The CRC decides nothing alone: a different volume with the same CRC is compared whole."""
+    first = volume(0, (4, 4, 8))
+    twin = np.frombuffer(crc_twin(first.tobytes()), np.uint16).reshape(first.shape)
+    assert zlib.crc32(twin.tobytes()) == zlib.crc32(first.tobytes())
+    assert not np.array_equal(twin, first)
+    vols, g = _sent([first, twin, twin])
+    assert [v.repeated for v in vols] == [0, 0, 1]
+    assert g.counters["repeated"] == 1

@@ -121,6 +121,28 @@ def test_corrupted_frame_is_rejected_and_the_next_one_read(grabber, mock, fault)
     assert any(e[1] == "corrupted" for e in grabber.events)
 
 
+def test_a_frozen_picture_from_the_mock_is_counted_and_each_repeat_flagged(grabber, mock):
+    """The mock repeats one payload under fresh headers (issue #21): every frame passes its
+    header and CRC checks, and only the grabber's repeat check tells the picture froze."""
+    grabber.start()
+    first = grabber.get(timeout=3)
+    assert first is not None
+    mock.set_faults(freeze=20)
+    done = collect_until(grabber, lambda vs: vs[-1].repeated == 0 and any(v.repeated for v in vs))
+    vols = [first, *done]
+    runs = [v.repeated for v in vols]
+    start = runs.index(1)
+    assert start >= 1 and runs[start - 1] == 0 and runs[start:] == [*range(1, 21), 0]
+    frozen = vols[start - 1 : start + 20]
+    assert all(np.array_equal(v.data, frozen[0].data) for v in frozen)
+    assert not np.array_equal(vols[start + 20].data, frozen[0].data)
+    idx = [v.frame_index for v in frozen]
+    assert idx == list(range(idx[0], idx[0] + 21))  # fresh headers: a stream in good health
+    assert grabber.counters["repeated"] == 20 == mock.stats["frozen"]
+    assert grabber.counters["corrupted"] == 0
+    assert [k for _, k, _ in grabber.events].count("repeated") == 2  # the run's start and end
+
+
 def test_disconnect_is_reported_and_recovered(grabber, mock):
     events = []
     grabber.add_event_listener(lambda kind, detail: events.append((kind, detail)))

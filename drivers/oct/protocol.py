@@ -59,6 +59,9 @@ class Frame(NamedTuple):
     t_device_ns: int
     data: np.ndarray  # read-only, shape and dtype from the header
     t_start_ns: int | None = None  # the t_ns fed with the bytes that held the frame's magic
+    # the payload's CRC32, checked on the way in: a grabber tells a repeated payload (a frozen
+    # picture under fresh headers) by it without hashing the volume again
+    payload_crc: int | None = None
 
 
 def header_len(ndim: int) -> int:
@@ -296,7 +299,7 @@ class Decoder:
             self._in_sync = True
             self.frames += 1
             data = np.frombuffer(payload, dtype=DTYPES[code]).reshape(shape)
-            out.append(Frame(index, t_dev, data, t_start))
+            out.append(Frame(index, t_dev, data, t_start, pcrc))
 
     def _check_header(
         self, index: int, hlen: int, plen: int, code: int, ndim: int, buf: bytearray

@@ -28,6 +28,15 @@ within 1000 ppm, t_recv - t_device over the last two seconds has a lower envelop
 well under a millisecond; a frame more than `gate_ns` above it was sent late and is not fitted
 (its time comes from the line), and a frame far *below* it shows that the earlier samples were
 late, so the fit restarts from the recent on-time samples.
+
+A frozen picture: an adapter (or a vendor buffer) that keeps sending one volume under fresh
+headers passes every check above and looks like a healthy stream, while the estimates made from
+it, the only protection of a session without the force sensor, see a needle that does not move.
+A frame whose payload CRC (checked by the decoder anyway) equals the previous frame's, and whose
+payload is then byte for byte the same (compared only on a CRC match, so a healthy stream pays
+one integer comparison per frame), is a repeat: counted in `repeated`, reported as an event when
+a run starts and when it ends, and delivered as a StreamVolume whose `repeated` is its place in
+the run (0 for a fresh payload). Detector noise makes two real volumes never equal.
 """
 
 from __future__ import annotations
@@ -38,6 +47,8 @@ import time
 from collections.abc import Mapping
 from urllib.parse import urlparse
 
+import numpy as np
+
 from drivers.oct.grabber import FrameGrabber, OCTConnectionError, OCTError, Volume
 from drivers.oct.protocol import Decoder
 from drivers.timing import DeviceTimeCheck, SendTimeFit
@@ -46,7 +57,26 @@ RECV_BYTES = 1 << 20
 
 
 # the stream's own counters, beside the grabbers' (drivers.oct.grabber)
-STREAM_COUNTERS = ("bytes", "wrong_shape", "late", "clock_faults", "clock_resyncs")
+STREAM_COUNTERS = ("bytes", "wrong_shape", "late", "clock_faults", "clock_resyncs", "repeated")
+
+
+class StreamVolume(Volume):
+    """A Volume that says whether its payload repeats the previous frame's: `repeated` is the
+    number of frames in a row, this one included, that repeated the payload before them (0: a
+    fresh payload). The Volume contract (drivers.oct.grabber) has no such field, so consumers
+    read it as `getattr(volume, "repeated", 0)`: other sources' volumes are never repeats."""
+
+    repeated = 0  # a fresh payload; a repeat's own run length is set on the instance
+
+    def __new__(cls, *fields, repeated: int = 0):
+        self = super().__new__(cls, *fields)
+        if repeated:
+            self.repeated = int(repeated)
+        return self
+
+    def _replace(self, **changes) -> StreamVolume:
+        """Keeps `repeated` (the tuple's own _replace would build a fresh payload's volume)."""
+        return type(self)(*Volume._replace(self, **changes), repeated=self.repeated)
 
 
 def parse_tcp_url(url: str) -> tuple[str, int]:
@@ -90,6 +120,8 @@ class StreamGrabber(FrameGrabber):
         self._sock_lock = threading.Lock()
         self.connected = False
         self.last_error: str | None = None
+        self._last_payload: tuple[int | None, np.ndarray | None, int] = (None, None, -1)
+        self._repeat_run = 0  # repeats in a row of the payload in _last_payload
 
     def _gate_ns(self) -> int:
         return int(0.5e9 / self.rate_hz)  # half a period above the envelope is late
@@ -210,7 +242,40 @@ class StreamGrabber(FrameGrabber):
         self.n["late"] = self.clock.late
         half = self.clock.rate * 0.5e9 / self.rate_hz
         t_mid = int(t_end - half) + self.latency_offset_ns
-        self._deliver(Volume(f.frame_index, f.t_device_ns, t_recv, t_mid, f.data))
+        repeated = self._repeats(f)
+        self._deliver(
+            StreamVolume(f.frame_index, f.t_device_ns, t_recv, t_mid, f.data, repeated=repeated)
+        )
+
+    def _repeats(self, f) -> int:
+        """The frame's place in a run of repeated payloads (0: fresh). The CRC the decoder
+        checked decides first; only a match costs one pass over the payloads to compare them."""
+        crc, prev, first = self._last_payload
+        run = self._repeat_run
+        if (
+            f.payload_crc is None
+            or f.payload_crc != crc
+            or prev is None
+            or not np.array_equal(prev, f.data)
+        ):
+            if run:
+                self._event(
+                    "repeated",
+                    f"frame_index {f.frame_index}: a fresh payload after {run} repeats of "
+                    f"frame_index {first}'s",
+                )
+            self._repeat_run = 0
+            self._last_payload = (f.payload_crc, f.data, f.frame_index)
+            return 0
+        run = self._repeat_run = run + 1
+        self.n["repeated"] += 1
+        if run == 1:
+            self._event(
+                "repeated",
+                f"frame_index {f.frame_index} repeats the payload of frame_index {first} "
+                f"(CRC32 {crc:#010x}) under a fresh header: a frozen picture",
+            )
+        return run
 
     def _clock_fault(self, f, t_device: int | None, resync: bool) -> str:
         head = f"frame_index {f.frame_index}: t_device_ns {f.t_device_ns}"

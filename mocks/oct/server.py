@@ -29,7 +29,9 @@ Faults (constructor `faults=` or thread-safe `set_faults(...)`, each consumed as
 drop_next=n (skip sending the next n frames), drop_indices={...} (skip those frame indices),
 stall_s=x (the sender freezes for x seconds once; frames queue up and go out late in a burst),
 disconnect=True (send half of the next frame, then close the connection), corrupt_header=n and
-corrupt_payload=n (flip one byte in the header / payload of the next n frames).
+corrupt_payload=n (flip one byte in the header / payload of the next n frames), freeze=n (the
+next n frames acquired carry the payload of the frame before them under their own fresh headers:
+a frozen picture that every header and CRC check passes; stat `frozen`).
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ _FAULT_KEYS = (
     "disconnect",
     "corrupt_header",
     "corrupt_payload",
+    "freeze",
 )
 
 
@@ -114,6 +117,7 @@ class OCTMock:
             "dropped": 0,
             "corrupted_header": 0,
             "corrupted_payload": 0,
+            "frozen": 0,  # frames acquired with the payload of the frame before them (freeze=n)
             "disconnects": 0,
             "stalls": 0,
             "late": 0,  # frames sent more than one period after their acquisition ended
@@ -269,6 +273,7 @@ class OCTMock:
             return int((clock.device_ns(time.monotonic_ns()) - dev0) // period_dev) - 1
 
         k = 0
+        last = None  # the previous frame's volume: what a freeze fault sends again
         burst_through = -1  # the frames a stall fault queued go out late, in a burst
         while not self._stop.is_set():
             oldest_held = newest_acquired() - BACKLOG_FRAMES + 1
@@ -285,7 +290,12 @@ class OCTMock:
                 return
             surface = self.surface_provider(t_mid - self.latency_ns)
             # rendered and encoded (the payload CRC of ~1 MB takes a while) before the send is due
-            parts = encode_parts(k, dev_start, self._render(surface))
+            volume = self._render(surface)
+            if last is not None and self._take_fault("freeze"):
+                volume = last  # the picture froze: the same payload under a fresh header
+                self.stats["frozen"] += 1
+            last = volume
+            parts = encode_parts(k, dev_start, volume)
             self.stats["frames"] += 1
             due = t_end + clock.delay_ns()
             if not self._sleep_until(due):
