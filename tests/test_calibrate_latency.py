@@ -9,6 +9,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from drivers.timing import SendTimeFit
 from mocks.truth import open_truth
 from recorder import open_experiment
 from rig import cli
@@ -41,22 +42,75 @@ def test_a_lag_at_the_edge_of_the_search_is_refused():
         fit_lag(t_vol, signal, t_pose, travel, 0.04, 1 / 60)
 
 
-def test_on_the_mock_the_command_recovers_the_hidden_latency(tmp_path):
+def mock_send_shift_s(truth, frames, fit_args) -> tuple[float, float]:
+    """How far the OCT mock's own send delay moves the lag the calibration finds: (shift, median
+    send delay), in s.
+
+    The mock sends frame k at t_send = its window's end + a transport delay + however late its
+    sender woke (a loaded host makes every frame late; a starved one keeps it up to its 0.5 s
+    backlog behind). The stack times a volume by the lower envelope of its receive times
+    (drivers.timing.SendTimeFit) minus half a period (drivers/oct/stream.py), so a send delay
+    that every frame has is indistinguishable from acquisition time: a real adapter's is what
+    `[oct] latency_offset_ns` absorbs, and the calibration rightly recovers hidden latency + it.
+    Its floor is not enough: when the lateness changes within the envelope's 10 s the line
+    tilts (up to its 1000 ppm) and stamps drift by several ms. So the truth's emission times are
+    put through that same envelope (what a receiver with no delay of its own would stamp), and
+    the lag fit is run on those stamps and on the true mid times, with the calibration's own
+    volumes, signal and poses: the difference is the mock's share of the recovered lag. What
+    the stack adds (its receive side, its pose stamps) stays in the comparison."""
+    fi, mid, send = truth["oct/frame_index"], truth["oct/t_mid_ns"], truth["oct/t_send_ns"]
+    half = float(np.median(np.diff(mid) / np.diff(fi))) / 2  # host ns (the mock's clock drifts)
+    env = SendTimeFit(int(half))  # as drivers.oct.stream.StreamGrabber builds it (gate: half)
+    end = (mid + half).astype(np.int64)  # the true end of each window, host ns
+    line = np.array([env.update(int(x), int(y)) for x, y in zip(end, send, strict=True)])
+    idx = np.searchsorted(fi, frames)
+    assert np.array_equal(fi[np.minimum(idx, len(fi) - 1)], frames)  # every volume was sent
+    true_mid = mid[idx]
+    mock_mid = true_mid + (line[idx] - end[idx])
+    shift = fit_lag(mock_mid, *fit_args).lag_s - fit_lag(true_mid, *fit_args).lag_s
+    return shift, float(np.median(send[idx] - end[idx])) * 1e-9
+
+
+def test_on_the_mock_the_command_recovers_the_hidden_latency(tmp_path, monkeypatch):
+    from rig.calibrate import latency, steps
+
     cfg = tmp_path / "rig.toml"
     import tomli_w
 
     cfg.write_text(tomli_w.dumps(SLACK))
+    seen = {}
+
+    def run_latency(rig):  # its result keeps the volumes the fit used (frame index, stamp)
+        seen["res"] = res = real_run_latency(rig)
+        return res
+
+    def spy_fit_lag(t_vol, *rest):  # the signal, the poses and the travel the fit was given
+        seen["fit_args"] = rest
+        return fit_lag(t_vol, *rest)
+
+    real_run_latency = steps.run_latency
+    monkeypatch.setattr(steps, "run_latency", run_latency)
+    monkeypatch.setattr(latency, "fit_lag", spy_fit_lag)
     out, truth = tmp_path / "latency.toml", tmp_path / "truth.h5"
     rc = cli.main(["calibrate", "latency", "--mock", "--config", str(cfg), "--truth", str(truth),
                    "--seed", "5", "--out", str(out)])  # fmt: skip
     assert rc == 0
     got = tomllib.loads(out.read_text())["oct"]["latency_offset_ns"]
-    hidden = open_truth(truth).attrs["oct_latency_ns"]
-    print(f"latency: hidden {hidden / 1e6:.3f} ms, recovered {-got / 1e6:.3f} ms")
-    # 0.00-0.15 ms on a quiet host, up to 0.64 ms in a slow spell of a loaded one (both clocks it
-    # compares are host receive times; docs/calibration.md): 1 ms is 1/17 of a frame, a quarter
-    # of the latency it corrects
-    assert abs(-got - hidden) < 1_000_000
+    t = open_truth(truth)
+    hidden = t.attrs["oct_latency_ns"]
+    frames = np.asarray(seen["res"].collector.volume_frame)
+    shift_s, median_s = mock_send_shift_s(t, frames, seen["fit_args"])
+    want = hidden + shift_s * 1e9
+    print(
+        f"latency: hidden {hidden / 1e6:.3f} ms, recovered {-got / 1e6:.3f} ms; the mock's send "
+        f"delay (median {median_s * 1e3:.3f} ms) moves it by {shift_s * 1e3:+.3f} ms: off by "
+        f"{(-got - want) / 1e6:+.3f} ms"
+    )
+    # held to what the mock did: the hidden latency plus the mock's share (mock_send_shift_s).
+    # 0.00-0.15 ms on a quiet host, up to 0.64 ms in a slow spell of a loaded one (the poses
+    # are host receive times too; docs/calibration.md): 1 ms is 1/17 of a frame, a quarter of
+    # the latency it corrects
+    assert abs(-got - want) < 1_000_000
     assert out.with_suffix(".png").exists()
 
 
