@@ -264,7 +264,8 @@ class ExperimentWriter:
         self._buffered_volumes += 1
         if self._buffered_volumes >= 16:
             self._write_volumes()
-        self.maybe_flush()
+        # no flush here: the volume's label comes next, and a flush between them that then
+        # fails would leave the file one volume ahead of its labels
 
     def append_label(self, force: float, force_vector, valid: bool) -> None:
         self._check_open()
@@ -274,6 +275,7 @@ class ExperimentWriter:
             "label/valid": _field("label/valid", valid, (), "b"),
         }
         self._push("label", vals)
+        self.maybe_flush()
 
     def append_wrench(
         self, t_ns, t_recv_ns, rdt_sequence, ft_sequence, status, counts, wrench, tip
