@@ -16,7 +16,7 @@ import shlex
 import sys
 from pathlib import Path
 
-NAMES = ["hexapod", "ftsensor", "oct", "recorder", "stop", "models", "serve", "session"]
+NAMES = ["hexapod", "ftsensor", "oct", "recorder", "stop", "models", "serve", "session", "kill"]
 DEVICE_ONLY = ["cuda"]  # need a GPU: named on their own, never part of `all`
 DOC = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
 
