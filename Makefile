@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= runs
 
-.PHONY: install demo test lint format bench chromium clean
+.PHONY: install demo test check test-integration lint format bench chromium clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -33,6 +33,23 @@ chromium:
 
 test: $(STAMP) lint chromium
 	$(VENV)/bin/python -m pytest -q
+
+# The tiers (docs/testing.md): tests/conftest.py marks every test that starts a process or a
+# session (integration), drives Chromium (browser) or trains or exports a model (training).
+# `make check` is the rest (its budget: 3 minutes); `make test-integration` is what it leaves out.
+# `make test` above runs everything, serially, after the lint.
+FAST_TIER := not integration and not browser and not training
+
+# The fast tier takes ~4 CPU-minutes, so it runs on 2 workers (pytest-xdist, a file per worker
+# so module fixtures run once); its timing tests then run alone, not beside the other worker.
+check: $(STAMP)
+	@rc=0; \
+	$(VENV)/bin/python -m pytest -q -n 2 --dist loadfile -m "($(FAST_TIER)) and not timing" || rc=$$?; \
+	$(VENV)/bin/python -m pytest -q -m "($(FAST_TIER)) and timing" || rc=$$?; \
+	exit $$rc
+
+test-integration: $(STAMP) chromium
+	$(VENV)/bin/python -m pytest -q -m "not ($(FAST_TIER))"
 
 bench: $(STAMP)
 	$(VENV)/bin/rig bench all --write
