@@ -161,6 +161,7 @@ TIMING: dict[str, str] = {
     "test_oct_stream.py::test_a_stalls_late_burst_does_not_bend_the_clock_fit": "clock fit through a late burst",
     "test_oct_mock.py::test_a_starved_sender_loses_old_frames_and_never_falls_seconds_behind": "send lag bound",
     "test_serve.py::test_service_keeps_up_with_60_hz_volumes_and_estimates_each_one": "keeps up with 60 Hz",
+    "test_serve.py::test_a_service_slower_than_its_volumes_drains_the_backlog_in_flight_and_lags_one_estimate": "estimate age < 3 estimator delays",
     "test_trajectory.py::test_executor_keeps_its_rate_without_drift_over_10_s": "command rate and lateness over 10 s",
     "test_hexapod_driver.py::test_stop_now_from_another_thread_stops_while_a_query_waits": "stop latency < 0.5 s",
     "test_hostile_gcs.py::test_stop_now_is_bounded_while_a_write_is_blocked_on_a_controller_that_never_reads": "stop latency bound",
