@@ -21,6 +21,7 @@ from mocks.truth import open_truth
 from recorder import open_experiment
 from rig.children import Child
 from rig.devices import SessionError
+from rig.geometry import ToolGeometry
 from rig.session import Session, SessionOptions, load_config, make_plans
 from tests._session_helpers import (
     FAST,
@@ -375,7 +376,13 @@ def test_a_surface_deeper_than_the_window_is_refused_and_no_target_goes_past_the
             run_session(rig, tmp_path / "s", duration_s=1.0, overrides=merged(FAST, NO_LIMIT))
     finally:
         rig.close()
-    movs = [c for c in open_truth(rig.truth_path)["hexapod/command"] if c.startswith("MOV")]
-    zs = [float(c.split(" Z ")[1].split()[0]) for c in movs if " Z " in c]
-    # platform Z is where the tip touches at session.surface_z_mm (-12): never past the window
-    assert zs and min(zs) >= -12.0 - 1.0 - 0.05, min(zs)
+    geometry = ToolGeometry(rig.cfg["tool"])
+    surface_tip_z = geometry.tip([0, 0, -12.0, 0, 0, 0])[2]  # the tip at the expected surface
+    deepest = np.inf
+    for c in open_truth(rig.truth_path)["hexapod/command"]:
+        words = c.split()
+        if words[0] == "MOV" and len(words) == 13:  # every axis: the session's own targets
+            pose = [float(words[i + 1]) for i in range(1, 13, 2)]
+            deepest = min(deepest, geometry.tip(pose)[2])
+    # the tip never commanded further past the expected surface than the 1 mm window
+    assert surface_tip_z - deepest <= 1.0 + 1e-3, surface_tip_z - deepest
