@@ -13,6 +13,22 @@ import numpy as np
 MN = 1e3  # N -> mN
 
 
+def predict(model, dataset, device="cpu", batch: int = 32) -> tuple[np.ndarray, ...]:
+    """(targets, predictions) in N over a dataset, in its order (torch imported here: the
+    metrics need only numpy)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    model.eval()
+    ys, ps = [], []
+    for x, y in DataLoader(dataset, batch_size=batch, shuffle=False):
+        ps.append(model(x.to(device)).float().cpu())
+        ys.append(y)
+    if not ys:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return torch.cat(ys).numpy(), torch.cat(ps).numpy()
+
+
 def metrics(y: np.ndarray, yhat: np.ndarray) -> dict:
     """Metrics of predictions `yhat` against targets `y` (both in N)."""
     y, yhat = np.asarray(y, np.float64), np.asarray(yhat, np.float64)
@@ -47,7 +63,6 @@ def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu"
     `loaded`: the (model, checkpoint dict) of `inference.checkpoint.load_model`, when read."""
     from inference.checkpoint import load_model
     from inference.data import ForceDataset, Preprocessing, find_experiments
-    from inference.train import predict
 
     model, ckpt = loaded if loaded is not None else load_model(checkpoint, device)
     ds = ForceDataset(find_experiments(data), ckpt["representation"], ckpt["p"], ckpt["f"],

@@ -38,6 +38,8 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from inference import checkpoint, models
 from inference.checkpoint import FORMAT, STATE_FORMAT, CheckpointError, load_model
 from inference.data import ForceDataset, Preprocessing, find_experiments, representation_for, split
+from inference.evaluate import metrics as paper_metrics
+from inference.evaluate import predict
 from inference.sequences import TBPTT, Lanes, SequenceForward, predict_stream
 
 __all__ = ["EMA", "FORMAT", "STATE_FORMAT", "CheckpointError", "TensorBoardUnavailable",
@@ -160,18 +162,6 @@ def _dist() -> tuple[int, int]:
 
 
 @torch.no_grad()
-def predict(model: nn.Module, dataset, device="cpu", batch: int = 32) -> tuple[np.ndarray, ...]:
-    """(targets, predictions) in N over a dataset, in its order."""
-    model.eval()
-    ys, ps = [], []
-    for x, y in DataLoader(dataset, batch_size=batch, shuffle=False):
-        ps.append(model(x.to(device)).float().cpu())
-        ys.append(y)
-    if not ys:
-        return np.zeros(0, np.float32), np.zeros(0, np.float32)
-    return torch.cat(ys).numpy(), torch.cat(ps).numpy()
-
-
 def param_digest(model: nn.Module) -> str:
     """A digest of the model's parameters (names, shapes, dtypes and bytes; buffers left out:
     batch-norm statistics are per process in distributed training)."""
@@ -309,8 +299,6 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
             metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
             metrics["val_mse"] = float(np.mean((yhat - y) ** 2))
             if len(y) >= 2:  # the paper's relative MAE and Pearson's r (inference.evaluate)
-                from inference.evaluate import metrics as paper_metrics
-
                 m = paper_metrics(y, yhat)
                 metrics["val_rmae"], metrics["val_pcc"] = m["rel_mae"], m["pearson_r"]
             for key, tag in (("val_mae", "mae"), ("val_rmae", "rmae"), ("val_pcc", "pcc"),

@@ -5,6 +5,7 @@ the reserve and sidecar files that let a file be finished after ENOSPC.
 from __future__ import annotations
 
 import errno as _errno
+import json
 import os
 import re
 import time
@@ -55,6 +56,18 @@ def reserve_path(path: Path) -> Path:
 def sidecar_path(path: Path) -> Path:
     """Where the final status goes when the file itself could not take it."""
     return path.with_name(f"{path.name}.status.json")
+
+
+def read_sidecar(path: str | os.PathLike) -> dict | None:
+    """The final status the writer could not put into the file (after a write error), if any."""
+    side = sidecar_path(Path(path))
+    try:
+        data = json.loads(side.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("status"), str):
+        return None
+    return data
 
 
 def expected_bytes(

@@ -231,7 +231,7 @@ class Experiment:
                 name: h5file.intact_rows(self._f[name], size) for name in LAYOUT if name in self._f
             }
             if sb.open_for_write:  # a writer that failed may have left its last word beside it
-                from recorder.recover import read_sidecar
+                from recorder.diskspace import read_sidecar
 
                 self.sidecar = read_sidecar(self.path)
                 for name, n in ((self.sidecar or {}).get("rows") or {}).items():

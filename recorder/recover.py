@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from recorder import h5file
+from recorder.diskspace import read_sidecar
 from recorder.writer import STREAMS, reserve_path, sidecar_path
 
 
@@ -43,18 +44,6 @@ class RecoverError(ValueError):
     def __init__(self, path: str | os.PathLike, problem: str):
         self.path, self.problem = Path(path), problem
         super().__init__(f"{path}: {problem}")
-
-
-def read_sidecar(path: str | os.PathLike) -> dict | None:
-    """The final status the writer could not put into the file (after a write error), if any."""
-    side = sidecar_path(Path(path))
-    try:
-        data = json.loads(side.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(data, dict) or not isinstance(data.get("status"), str):
-        return None
-    return data
 
 
 def finalize(

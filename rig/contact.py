@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
 from rig.devices import SessionError
 from rig.motion import MotionTimeout, lease_mm, leased_move
 
-if TYPE_CHECKING:
-    from rig.procedure import Procedure
+Procedure = Any  # rig.procedure.Procedure, which calls these (named, not imported: no cycle)
 
 
 def find_contact(

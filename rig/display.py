@@ -53,7 +53,8 @@ import zmq
 
 from rig.bus import Message, Subscriber
 from rig.images import IMAGE_HZ, NeedleImage, decode_image, page_image
-from rig.messages import MalformedMessage
+from rig.messages import MalformedMessage, check_display_fields
+from rig.web_origin import allowed_hosts, refusal
 
 LIMIT_KEYS = ("force_limit_n", "estimate_limit_n", "predict_limit_n")
 STATIC = {
@@ -97,51 +98,6 @@ def _parse_detail(detail: str) -> dict | None:
     except (TypeError, ValueError):
         return None
     return obj if isinstance(obj, dict) else None
-
-
-def _int(h: Mapping, key: str, lo: int | None = None) -> None:
-    v = h.get(key)
-    if key in h and (isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo)):
-        rule = "an integer" if lo is None else f"an integer >= {lo}"
-        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be {rule}")
-
-
-def _number(h: Mapping, key: str) -> None:
-    v = h.get(key)
-    ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
-    if key in h and not ok:
-        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be a finite number")
-
-
-def check_display_fields(topic: str, h: Mapping) -> None:
-    """MalformedMessage unless every field the display reads of this topic has its type (those
-    decode_message leaves optional included), so apply() never fails half-way through."""
-    _int(h, "t_ns")
-    if topic == "wrench":
-        _number(h, "force_n")
-        tip = h.get("tip")
-        if h.get("force_n") is None and tip is not None:
-            ok = isinstance(tip, list) and len(tip) == 3
-            if ok:
-                ok = all(not isinstance(x, bool) and isinstance(x, int | float) for x in tip)
-            if not ok or not all(math.isfinite(x) for x in tip):
-                raise MalformedMessage(
-                    "field", f"header tip = {str(tip)[:40]!r}: must be 3 finite numbers"
-                )
-    elif topic == "estimate":
-        _int(h, "horizon", 0)
-        _number(h, "force")
-        if "force" not in h:
-            raise MalformedMessage("field", "header has no 'force'")
-        _int(h, "latency_ns")
-        _int(h, "skipped", 0)
-        _int(h, "frame_index")
-        if "model" in h and not isinstance(h["model"], str):
-            raise MalformedMessage(
-                "field", f"header model = {str(h['model'])[:40]!r}: must be text"
-            )
-    elif topic == "volume":
-        _int(h, "frame_index")
 
 
 class DisplayState:
@@ -442,33 +398,6 @@ class BusFeed:
 
 def _static(name: str) -> bytes:
     return resources.files("rig").joinpath("display_static", name).read_bytes()
-
-
-def allowed_hosts(bind_host: str, port: int) -> frozenset[str]:
-    """The Host header values of this display (lower case): its names with the port."""
-    names = {bind_host, "127.0.0.1", "localhost", "::1"}
-    out = set()
-    for name in names:
-        h = f"[{name}]" if ":" in name else name
-        out.add(f"{h}:{port}".lower())
-        if port == 80:  # a browser leaves out the default port
-            out.add(h.lower())
-    return frozenset(out)
-
-
-def refusal(headers, hosts: frozenset[str]) -> str | None:
-    """Why a request with these headers is refused (None: it is this display's own)."""
-    host = headers.get_all("Host")
-    if len(host) != 1 or host[0].strip().lower() not in hosts:
-        return f"Host {', '.join(host) or '(none)'} is not this display"
-    origin = headers.get_all("Origin")
-    if len(origin) > 1:
-        return "more than one Origin"
-    if origin:
-        o = origin[0].strip().lower()
-        if not (o.startswith("http://") and o[len("http://") :] in hosts):
-            return f"Origin {origin[0]} is not this display"
-    return None
 
 
 class DisplayServer:

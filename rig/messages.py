@@ -121,6 +121,52 @@ def _check_fields(topic: str, header: dict) -> None:
 MAX_IMAGE_VALUES = 1 << 20  # nx * (nz + ny) of an image (the rig's: 32 * (430 + 32))
 
 
+def _reader_int(h: Mapping, key: str, lo: int | None = None) -> None:
+    v = h.get(key)
+    if key in h and (isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo)):
+        rule = "an integer" if lo is None else f"an integer >= {lo}"
+        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be {rule}")
+
+
+def _reader_number(h: Mapping, key: str) -> None:
+    v = h.get(key)
+    ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+    if key in h and not ok:
+        raise MalformedMessage("field", f"header {key} = {str(v)[:40]!r}: must be a finite number")
+
+
+def check_display_fields(topic: str, h: Mapping) -> None:
+    """MalformedMessage unless every field a reader of this topic may use has its type (those
+    decode_message leaves optional included), so that a display applying it never fails
+    half-way through (rig.display counts the reject and goes on)."""
+    _reader_int(h, "t_ns")
+    if topic == "wrench":
+        _reader_number(h, "force_n")
+        tip = h.get("tip")
+        if h.get("force_n") is None and tip is not None:
+            ok = isinstance(tip, list) and len(tip) == 3
+            if ok:
+                ok = all(not isinstance(x, bool) and isinstance(x, int | float) for x in tip)
+            if not ok or not all(math.isfinite(x) for x in tip):
+                raise MalformedMessage(
+                    "field", f"header tip = {str(tip)[:40]!r}: must be 3 finite numbers"
+                )
+    elif topic == "estimate":
+        _reader_int(h, "horizon", 0)
+        _reader_number(h, "force")
+        if "force" not in h:
+            raise MalformedMessage("field", "header has no 'force'")
+        _reader_int(h, "latency_ns")
+        _reader_int(h, "skipped", 0)
+        _reader_int(h, "frame_index")
+        if "model" in h and not isinstance(h["model"], str):
+            raise MalformedMessage(
+                "field", f"header model = {str(h['model'])[:40]!r}: must be text"
+            )
+    elif topic == "volume":
+        _reader_int(h, "frame_index")
+
+
 def _check_image(header: dict, dtype: np.dtype, shape: tuple[int, ...]) -> None:
     """An image payload: uint16 (x, B-scan depth + depth map y), its needle row within y."""
     if dtype != np.dtype("<u2"):

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import http.server
 import socketserver
-from typing import TYPE_CHECKING
+from typing import Any
 
 from drivers.ftsensor import codec
 
-if TYPE_CHECKING:
-    from mocks.netft.server import NetFTMock
+NetFTMock = Any  # mocks.netft.server.NetFTMock, which serves these (named, not imported: no cycle)
 
 
 def netftapi2_xml(mock: NetFTMock) -> str:
