@@ -423,14 +423,8 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
     lsl = _LslBeside(console, opts, session_id, failures) if opts.lsl else None
     try:
         if opts.mock:
-            if opts.truth is not None:
-                Path(opts.truth).parent.mkdir(parents=True, exist_ok=True)
             mock = MockChild(opts.config_path, opts.truth, opts.mock_args)
-            ready = mock.start()
-            from mocks.rig import config_overrides  # the mock's endpoints: only with --mock
-
-            cfg = cfg.replace(**config_overrides(ready))
-            console.print(f"mock rig: {json.dumps(ready)}", markup=False, highlight=False)
+            cfg = _start_mock(mock, opts, cfg, console)
         try:
             publisher = bus.Publisher.from_config(cfg["bus"])
             console.print(f"bus: publishing volume, wrench, pose, event on {publisher.endpoint}")
@@ -453,16 +447,7 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
             control.allow_display_port(cfg["display"]["port"])
         if opts.display and publisher is not None:
             display = _start_display(console, cfg, publisher, control)
-        if opts.clear_stops_as is not None:
-            decide = named_operator(opts.clear_stops_as)
-        elif opts.mock and not sys.stdin.isatty():
-            decide = named_operator("mock operator")
-            console.print(
-                "mock rig: a simulated operator clears each stop, so every experiment runs "
-                "(on a real rig the latch waits for you)"
-            )
-        else:
-            decide = terminal_operator(opts.quiet, page=control)
+        decide = _operator(opts, console, control)
         session = Session(
             cfg, plans, out_dir, session_id, console=console, quiet=opts.quiet,
             publisher=publisher, decide=decide, listen_bus=True,
@@ -497,28 +482,7 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
         failure = str(e)
     finally:
         with deferred():  # a signal now must not cut the children's and files' closing short
-            if display is not None:
-                try:
-                    display.close()
-                except Exception as e:  # counted and reported below
-                    failures.append(f"display close: {type(e).__name__}: {e}")
-            if control is not None:
-                control.close()
-                refused = {k: v for k, v in control.refused.items() if v}
-                if refused:
-                    failures.append(
-                        f"control: requests refused {refused} (last: {control.last_refusal})"
-                    )
-            if lsl is not None:
-                lsl.close()
-            if estimator is not None:
-                estimator.close()
-                failures += estimator.failures
-            if publisher is not None:
-                publisher.close()
-            if mock is not None:
-                mock.close()
-                failures += mock.failures
+            _close_beside(failures, display, control, lsl, estimator, publisher, mock)
     if lsl_error is not None:
         report_failures(console, failures)
         console.print(f"rig session: refused before any motion: {lsl_error}", markup=False)
@@ -528,6 +492,55 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
             console, opts, cfg, out_dir, results, failures, failure, interrupted, guard.signum
         )
     return guard.exit_status if rc == 0 and guard.signum is not None else rc
+
+
+def _start_mock(mock: MockChild, opts: SessionOptions, cfg, console: Console):
+    """`rig mock` in its child process; the config pointed at its endpoints."""
+    if opts.truth is not None:
+        Path(opts.truth).parent.mkdir(parents=True, exist_ok=True)
+    ready = mock.start()
+    from mocks.rig import config_overrides  # the mock's endpoints: only with --mock
+
+    console.print(f"mock rig: {json.dumps(ready)}", markup=False, highlight=False)
+    return cfg.replace(**config_overrides(ready))
+
+
+def _operator(opts: SessionOptions, console: Console, control):
+    """Who answers a stop: the named operator, a simulated one on the mock rig without a
+    terminal, or the person at the terminal (or the display's page)."""
+    if opts.clear_stops_as is not None:
+        return named_operator(opts.clear_stops_as)
+    if opts.mock and not sys.stdin.isatty():
+        console.print(
+            "mock rig: a simulated operator clears each stop, so every experiment runs "
+            "(on a real rig the latch waits for you)"
+        )
+        return named_operator("mock operator")
+    return terminal_operator(opts.quiet, page=control)
+
+
+def _close_beside(failures: list[str], display, control, lsl, estimator, publisher, mock) -> None:
+    """Close what ran beside the session, last started first; what failed is counted."""
+    if display is not None:
+        try:
+            display.close()
+        except Exception as e:  # counted and reported in the summary
+            failures.append(f"display close: {type(e).__name__}: {e}")
+    if control is not None:
+        control.close()
+        refused = {k: v for k, v in control.refused.items() if v}
+        if refused:
+            failures.append(f"control: requests refused {refused} (last: {control.last_refusal})")
+    if lsl is not None:
+        lsl.close()
+    if estimator is not None:
+        estimator.close()
+        failures += estimator.failures
+    if publisher is not None:
+        publisher.close()
+    if mock is not None:
+        mock.close()
+        failures += mock.failures
 
 
 def _report(console: Console, opts: SessionOptions, cfg, out_dir: Path,
