@@ -101,12 +101,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _calibrate(action: str, cfg, out: Path, console: Console) -> int:
+    from rig import safety
     from rig.calibrate import report
     from rig.calibrate.motion import CalibrationRig
     from rig.calibrate.steps import run_on
+    from rig.signal_stop import SignalStop
 
     before = cfg
-    with CalibrationRig.open(cfg, log=lambda t: console.print(t, markup=False)) as rig:
+    say = lambda t: console.print(t, markup=False)  # noqa: E731
+    # a signal stops the hexapod first, as in a session; SessionSignal unwinds (exit 128 + n)
+    with SignalStop(say=say) as guard, CalibrationRig.open(cfg, log=say) as rig:
+        guard.stop = lambda name: rig.safety.latch.trip(*safety.signal_trip(name))
         try:
             _, results = run_on(rig, [action])
         finally:
