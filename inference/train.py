@@ -236,66 +236,105 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict:
 def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class, writers):
     """The body of `train`. The SummaryWriter (`writer_class`, rank 0) is opened once the data
     is read, so a refused run leaves no event file; it goes into `writers` for train to close."""
-    writer = None
-
-    def scalar(tag: str, value: float, at: int) -> None:
-        if writer is not None:
-            writer.add_scalar(tag, value, at)
-
-    paths = find_experiments(cfg.data)
-    train_paths, val_paths = split(paths, cfg.val)
-    if not train_paths:
-        raise ValueError("no training experiments left after taking out the validation ones")
-    rep = representation_for(models.INPUTS[cfg.model], cfg.pseudo)
-    prep = Preprocessing()
-    train_set = ForceDataset(train_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir)
-    val_set = ForceDataset(val_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir) if val_paths else None
-    if len(train_set) == 0:
-        raise ValueError(f"no training windows with p={cfg.p}, f={cfg.f} in {train_set.names}")
+    run = _Run(cfg, log, distributed, rank, world, device)
+    run.read_data()
     if writer_class is not None:
-        writer = writer_class(log_dir=str(cfg.logdir))
-        writers.append(writer)
+        run.writer = writer_class(log_dir=str(cfg.logdir))
+        writers.append(run.writer)
+    run.build_model()
+    run.resume()
+    run.wrap_for_training()
+    run.fit()
+    return run.report()
 
-    model = models.build(cfg.model, history=cfg.p).to(device)
-    stateful = models.info(cfg.model).stateful
-    ema = EMA(model, cfg.ema)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-6)
-    drop_last = len(train_set) >= cfg.batch * world
-    if distributed and not stateful:
-        sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=cfg.seed,
-                                     drop_last=drop_last)  # fmt: skip
-    steps_per_epoch = max(1, (len(train_set) // world) // cfg.batch if drop_last else 1)
-    if stateful:  # truncated BPTT over lanes walking the experiments (inference.sequences)
-        steps_per_epoch = Lanes(train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
-                                cfg.lane_frames).steps_per_epoch() // world or 1  # fmt: skip
-    total = cfg.epochs * steps_per_epoch
-    if cfg.max_steps is not None:
-        total = min(total, cfg.max_steps)
 
-    start_epoch, step, best, history = 0, 0, math.inf, []
-    spath = state_path(cfg.out)
-    if cfg.resume and spath.exists():
-        st = checkpoint.load_state(spath, device, cfg.model)
-        checkpoint.apply_state(spath, st, model, opt, ema)
-        start_epoch, step, best, history = st["epoch"], st["step"], float(st["best"]), st["history"]
-        log(f"resumed from {spath} at epoch {start_epoch}, step {step}")
-    net = SequenceForward(model) if stateful else model
-    net = nn.parallel.DistributedDataParallel(net) if distributed else net
-    tbptt = TBPTT(net) if stateful else None
-    eval_model = copy.deepcopy(model)
-    loss_fn = nn.MSELoss()
-    train_names, val_names = train_set.names, val_set.names if val_set else []
-    last_val: dict = {}
+class _Run:
+    """One run of `_train`. Its stages share the model, the optimiser, the step, the best score
+    and the history, and validation and the state file read them as they stand: one object, so
+    that each stage can be a method of its own."""
 
-    def validate(epoch: int, extra: dict) -> dict:
-        nonlocal best
-        ema.copy_to(eval_model)
-        metrics = {"epoch": epoch, "step": step, "ema_updates": ema.updates, **extra}
+    def __init__(self, cfg: TrainConfig, log, distributed, rank, world, device) -> None:
+        self.cfg, self.log, self.distributed = cfg, log, distributed
+        self.rank, self.world, self.device = rank, world, device
+        self.writer = None
+
+    def scalar(self, tag: str, value: float, at: int) -> None:
+        if self.writer is not None:
+            self.writer.add_scalar(tag, value, at)
+
+    def read_data(self) -> None:
+        """Before the model or any log file: a run without training data is refused first."""
+        cfg = self.cfg
+        paths = find_experiments(cfg.data)
+        train_paths, val_paths = split(paths, cfg.val)
+        if not train_paths:
+            raise ValueError("no training experiments left after taking out the validation ones")
+        rep = self.rep = representation_for(models.INPUTS[cfg.model], cfg.pseudo)
+        prep = self.prep = Preprocessing()
+        train_set = ForceDataset(train_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir)
+        self.train_set = train_set
+        self.val_set = None
+        if val_paths:
+            self.val_set = ForceDataset(val_paths, rep, cfg.p, cfg.f, prep, cfg.cache_dir)
+        if len(train_set) == 0:
+            raise ValueError(f"no training windows with p={cfg.p}, f={cfg.f} in {train_set.names}")
+
+    def build_model(self) -> None:
+        """The model, its EMA and optimiser, and the steps the run takes (a resumed run counts
+        against the same total)."""
+        cfg, train_set, world = self.cfg, self.train_set, self.world
+        model = self.model = models.build(cfg.model, history=cfg.p).to(self.device)
+        stateful = self.stateful = models.info(cfg.model).stateful
+        self.ema = EMA(model, cfg.ema)
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-6)
+        drop_last = self.drop_last = len(train_set) >= cfg.batch * world
+        self.sampler = None
+        if self.distributed and not stateful:
+            self.sampler = DistributedSampler(train_set, world, self.rank, shuffle=True,
+                                              seed=cfg.seed, drop_last=drop_last)  # fmt: skip
+        steps_per_epoch = max(1, (len(train_set) // world) // cfg.batch if drop_last else 1)
+        if stateful:  # truncated BPTT over lanes walking the experiments (inference.sequences)
+            steps_per_epoch = Lanes(train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
+                                    cfg.lane_frames).steps_per_epoch() // world or 1  # fmt: skip
+        self.steps_per_epoch = steps_per_epoch
+        total = cfg.epochs * steps_per_epoch
+        if cfg.max_steps is not None:
+            total = min(total, cfg.max_steps)
+        self.total = total
+
+    def resume(self) -> None:
+        """Into the model, optimiser and EMA before DDP wraps the model, which takes rank 0's
+        weights for every process as it is made."""
+        cfg = self.cfg
+        self.start_epoch, self.step, self.best, self.history = 0, 0, math.inf, []
+        spath = self.spath = state_path(cfg.out)
+        if cfg.resume and spath.exists():
+            st = checkpoint.load_state(spath, self.device, cfg.model)
+            checkpoint.apply_state(spath, st, self.model, self.opt, self.ema)
+            self.start_epoch, self.step = st["epoch"], st["step"]
+            self.best, self.history = float(st["best"]), st["history"]
+            self.log(f"resumed from {spath} at epoch {self.start_epoch}, step {self.step}")
+
+    def wrap_for_training(self) -> None:
+        net = SequenceForward(self.model) if self.stateful else self.model
+        self.net = nn.parallel.DistributedDataParallel(net) if self.distributed else net
+        self.tbptt = TBPTT(self.net) if self.stateful else None
+        self.eval_model = copy.deepcopy(self.model)
+        self.loss_fn = nn.MSELoss()
+        self.train_names = self.train_set.names
+        self.val_names = self.val_set.names if self.val_set else []
+        self.last_val: dict = {}
+
+    def validate(self, epoch: int, extra: dict) -> dict:
+        """With the EMA weights, which are what the checkpoint holds."""
+        cfg, val_set, step = self.cfg, self.val_set, self.step
+        self.ema.copy_to(self.eval_model)
+        metrics = {"epoch": epoch, "step": step, "ema_updates": self.ema.updates, **extra}
         if val_set is not None and len(val_set):
-            if stateful:  # as the estimator runs it: each experiment streamed from zero
-                y, yhat, _ = predict_stream(eval_model, val_set, device)
+            if self.stateful:  # as the estimator runs it: each experiment streamed from zero
+                y, yhat, _ = predict_stream(self.eval_model, val_set, self.device)
             else:
-                y, yhat = predict(eval_model, val_set, device)
+                y, yhat = predict(self.eval_model, val_set, self.device)
             metrics["val_mae"] = float(np.mean(np.abs(yhat - y)))
             metrics["val_mse"] = float(np.mean((yhat - y) ** 2))
             if len(y) >= 2:  # the paper's relative MAE and Pearson's r (inference.evaluate)
@@ -304,109 +343,141 @@ def _train(cfg: TrainConfig, log, distributed, rank, world, device, writer_class
             for key, tag in (("val_mae", "mae"), ("val_rmae", "rmae"), ("val_pcc", "pcc"),
                              ("val_mse", "mse")):  # fmt: skip
                 if key in metrics:
-                    scalar(f"val/{tag}", metrics[key], step)
-        history.append(metrics)
+                    self.scalar(f"val/{tag}", metrics[key], step)
+        self.history.append(metrics)
         score = metrics.get("val_mae", -float(step))  # no validation set: keep the newest
-        if score < best or val_set is None:
-            best = score if val_set is not None else best
-            ckpt = build_checkpoint(cfg, ema.shadow, rep, prep, train_names, val_names,
-                                    {**metrics, "history": history})  # fmt: skip
+        if score < self.best or val_set is None:
+            self.best = score if val_set is not None else self.best
+            ckpt = build_checkpoint(cfg, self.ema.shadow, self.rep, self.prep,
+                                    self.train_names, self.val_names,
+                                    {**metrics, "history": self.history})  # fmt: skip
             checkpoint.save(ckpt, cfg.out)
         return metrics
 
-    def save_state(epoch: int) -> None:
-        checkpoint.save({"format": STATE_FORMAT, "model_name": cfg.model,
-                         "model": model.state_dict(), "optimizer": opt.state_dict(),
-                         "ema": ema.state_dict(), "epoch": epoch, "step": step, "best": best,
-                         "history": history}, spath)  # fmt: skip
+    def save_state(self, epoch: int) -> None:
+        checkpoint.save({"format": STATE_FORMAT, "model_name": self.cfg.model,
+                         "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                         "ema": self.ema.state_dict(), "epoch": epoch, "step": self.step,
+                         "best": self.best, "history": self.history}, self.spath)  # fmt: skip
 
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-    )
+    def fit(self) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
 
-    bar = Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
-        disable=not cfg.progress or rank != 0,
-    )  # fmt: skip
-    Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-    losses: list[float] = []
-    epoch = start_epoch
-    with bar:
-        task = bar.add_task(cfg.model, total=total, completed=step, info="")
-        while step < total:
-            epoch_losses: list[float] = []
-            done_in_epoch = step - epoch * steps_per_epoch
-            t_epoch, samples = time.perf_counter(), 0
-            if stateful:  # each process its own lanes, drawn from seed, epoch and rank
-                loader = Lanes(train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
-                               cfg.lane_frames, seed=(cfg.seed * 100_003 + epoch) * 64 + rank)  # fmt: skip
-                tbptt.state = None
-            elif distributed:
-                sampler.set_epoch(epoch)
-                order = sampler
-            else:
-                g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
-                order = RandomSampler(train_set, generator=g)
-            if not stateful:
-                loader = DataLoader(train_set, cfg.batch, sampler=order, drop_last=drop_last,
-                                    num_workers=cfg.workers)  # fmt: skip
-            net.train()
-            for b, batch in enumerate(loader):
-                if b < done_in_epoch:  # resumed mid-epoch: replay the same order, skip what ran
-                    continue
-                if b >= steps_per_epoch or step >= total:
-                    break
-                x = batch[0]
-                opt.zero_grad(set_to_none=True)
-                if stateful:
-                    loss = tbptt.loss(*(t.to(device) for t in batch))
-                else:
-                    loss = loss_fn(net(x.to(device)), batch[1].to(device))
-                loss.backward()
-                opt.step()
-                ema.update(model)
-                step += 1
-                samples += x.shape[0] * (x.shape[1] if stateful else 1)  # frames for lanes
-                losses.append(loss.item())
-                epoch_losses.append(losses[-1])
-                scalar("train/loss", losses[-1], step)
-                scalar("train/lr", opt.param_groups[0]["lr"], step)
-                info = f"loss {np.mean(losses[-20:]):.4g}"
-                if "val_mae" in last_val:
-                    info += f"  val MAE {last_val['val_mae'] * 1e3:.1f} mN"
-                bar.update(task, completed=step, info=info)
-            elapsed = time.perf_counter() - t_epoch
-            if samples and elapsed > 0:  # every process runs the same steps of equal batches
-                scalar("train/throughput", samples * world / elapsed, step)
-            finished_epoch = step >= (epoch + 1) * steps_per_epoch
-            epoch += finished_epoch
-            # the epoch's mean training loss over every process's steps
-            extra = {"train_loss": _mean_over_ranks(epoch_losses, distributed, device)}
-            if epoch_losses:
-                scalar("train/epoch_loss", extra["train_loss"], step)
-            if distributed and step >= total:
-                # DDP keeps the parameters identical on every process: check it, and record it
-                digests: list = [None] * world
-                dist.all_gather_object(digests, param_digest(model))
-                extra["rank_param_digests"] = digests
-                if len(set(digests)) != 1:
-                    raise RuntimeError(f"distributed training: the processes' weights differ "
-                                       f"({', '.join(digests)})")  # fmt: skip
-            if rank == 0:
-                if (finished_epoch and epoch % cfg.val_every == 0) or step >= total:
-                    last_val = validate(epoch, extra)
-                save_state(epoch)
-            if distributed:
-                dist.barrier()
-    result = {"steps": step, "epochs": epoch,
-              "best_val_mae": best if math.isfinite(best) else None, "losses": losses,
-              "train_experiments": train_names, "val_experiments": val_names,
-              "logdir": str(cfg.logdir) if writer is not None else None, **last_val}  # fmt: skip
-    if distributed:
-        dist.destroy_process_group()
-    return result if rank == 0 else {}
+        cfg = self.cfg
+        bar = self.bar = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+            disable=not cfg.progress or self.rank != 0,
+        )  # fmt: skip
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        self.losses: list[float] = []
+        self.epoch = self.start_epoch
+        with bar:
+            self.task = bar.add_task(cfg.model, total=self.total, completed=self.step, info="")
+            while self.step < self.total:
+                self.run_epoch()
+
+    def run_epoch(self) -> None:
+        """The rest of an epoch: a resumed run replays its order and skips the steps that ran."""
+        epoch_losses: list[float] = []
+        done_in_epoch = self.step - self.epoch * self.steps_per_epoch
+        t_epoch, samples = time.perf_counter(), 0
+        loader = self.epoch_loader()
+        self.net.train()
+        for b, batch in enumerate(loader):
+            if b < done_in_epoch:  # resumed mid-epoch: replay the same order, skip what ran
+                continue
+            if b >= self.steps_per_epoch or self.step >= self.total:
+                break
+            samples += self.train_step(batch, epoch_losses)
+        elapsed = time.perf_counter() - t_epoch
+        self.end_epoch(epoch_losses, samples, elapsed)
+
+    def epoch_loader(self):
+        """Epoch e's order, drawn from the seed and e (and the rank), so a resumed run and every
+        rerun see the same batches."""
+        cfg, epoch = self.cfg, self.epoch
+        if self.stateful:  # each process its own lanes, drawn from seed, epoch and rank
+            seed = (cfg.seed * 100_003 + epoch) * 64 + self.rank
+            loader = Lanes(self.train_set.experiments, cfg.batch, cfg.tbptt, cfg.p, cfg.f,
+                           cfg.lane_frames, seed=seed)  # fmt: skip
+            self.tbptt.state = None
+            return loader
+        if self.distributed:
+            self.sampler.set_epoch(epoch)
+            order = self.sampler
+        else:
+            g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+            order = RandomSampler(self.train_set, generator=g)
+        return DataLoader(self.train_set, cfg.batch, sampler=order, drop_last=self.drop_last,
+                          num_workers=cfg.workers)  # fmt: skip
+
+    def train_step(self, batch, epoch_losses: list[float]) -> int:
+        """One optimiser step; returns the samples it took (frames, for lanes) for the epoch's
+        throughput."""
+        x = batch[0]
+        self.opt.zero_grad(set_to_none=True)
+        if self.stateful:
+            loss = self.tbptt.loss(*(t.to(self.device) for t in batch))
+        else:
+            loss = self.loss_fn(self.net(x.to(self.device)), batch[1].to(self.device))
+        loss.backward()
+        self.opt.step()
+        self.ema.update(self.model)
+        self.step += 1
+        samples = x.shape[0] * (x.shape[1] if self.stateful else 1)  # frames for lanes
+        losses = self.losses
+        losses.append(loss.item())
+        epoch_losses.append(losses[-1])
+        self.scalar("train/loss", losses[-1], self.step)
+        self.scalar("train/lr", self.opt.param_groups[0]["lr"], self.step)
+        info = f"loss {np.mean(losses[-20:]):.4g}"
+        if "val_mae" in self.last_val:
+            info += f"  val MAE {self.last_val['val_mae'] * 1e3:.1f} mN"
+        self.bar.update(self.task, completed=self.step, info=info)
+        return samples
+
+    def end_epoch(self, epoch_losses: list[float], samples: int, elapsed: float) -> None:
+        """Every process comes here, even in a cut-short epoch: the mean loss and the weights'
+        check are collective; rank 0 then validates (when due) and writes the state."""
+        cfg, step, distributed = self.cfg, self.step, self.distributed
+        if samples and elapsed > 0:  # every process runs the same steps of equal batches
+            self.scalar("train/throughput", samples * self.world / elapsed, step)
+        finished_epoch = step >= (self.epoch + 1) * self.steps_per_epoch
+        self.epoch += finished_epoch
+        # the epoch's mean training loss over every process's steps
+        extra = {"train_loss": _mean_over_ranks(epoch_losses, distributed, self.device)}
+        if epoch_losses:
+            self.scalar("train/epoch_loss", extra["train_loss"], step)
+        if distributed and step >= self.total:
+            # DDP keeps the parameters identical on every process: check it, and record it
+            digests: list = [None] * self.world
+            dist.all_gather_object(digests, param_digest(self.model))
+            extra["rank_param_digests"] = digests
+            if len(set(digests)) != 1:
+                raise RuntimeError(f"distributed training: the processes' weights differ "
+                                   f"({', '.join(digests)})")  # fmt: skip
+        if self.rank == 0:
+            if (finished_epoch and self.epoch % cfg.val_every == 0) or step >= self.total:
+                self.last_val = self.validate(self.epoch, extra)
+            self.save_state(self.epoch)
+        if distributed:
+            dist.barrier()
+
+    def report(self) -> dict:
+        """The final metrics on rank 0 ({} elsewhere), once the process group is gone."""
+        best = self.best
+        result = {"steps": self.step, "epochs": self.epoch,
+                  "best_val_mae": best if math.isfinite(best) else None, "losses": self.losses,
+                  "train_experiments": self.train_names, "val_experiments": self.val_names,
+                  "logdir": str(self.cfg.logdir) if self.writer is not None else None,
+                  **self.last_val}  # fmt: skip
+        if self.distributed:
+            dist.destroy_process_group()
+        return result if self.rank == 0 else {}

@@ -120,6 +120,40 @@ def _status_ok(status: str) -> bool:
     )
 
 
+def _check_options(compression: str, flush_interval_s: float) -> None:
+    """Refuse bad options before anything touches the disk."""
+    if compression not in COMPRESSIONS:
+        raise WriterError(f"compression = {compression!r}: must be one of {COMPRESSIONS}")
+    if not 0 < flush_interval_s <= 1.0:
+        raise WriterError(f"flush_interval_s = {flush_interval_s}: must be > 0 and <= 1")
+
+
+def _dataset_filters(compression: str) -> dict[str, Any]:
+    """The volumes' h5py filter keywords; the blosc ones need the optional hdf5plugin, so a
+    missing package is said (as a WriterError) before the file exists."""
+    comp: dict[str, Any] = {}
+    if compression == "lzf":
+        comp = {"compression": "lzf", "shuffle": True}
+    elif compression == "gzip":
+        comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+    elif compression.startswith("blosc-"):
+        try:
+            import hdf5plugin
+        except ImportError:
+            raise WriterError(
+                f"compression = {compression!r}: needs the hdf5plugin package (not installed)"
+            ) from None
+        cname = compression.split("-", 1)[1]
+        comp = dict(
+            hdf5plugin.Blosc(
+                cname=cname,
+                clevel=1 if cname == "zstd" else 5,
+                shuffle=hdf5plugin.Blosc.SHUFFLE,
+            )
+        )
+    return comp
+
+
 class ExperimentWriter:
     def __init__(
         self,
@@ -137,57 +171,20 @@ class ExperimentWriter:
         estimator_json: str | dict | None = None,
         calibration_json: str | dict | None = None,
     ):
-        if compression not in COMPRESSIONS:
-            raise WriterError(f"compression = {compression!r}: must be one of {COMPRESSIONS}")
-        if not 0 < flush_interval_s <= 1.0:
-            raise WriterError(f"flush_interval_s = {flush_interval_s}: must be > 0 and <= 1")
+        _check_options(compression, flush_interval_s)
         self.path = Path(path)
         self.volume_shape = tuple(int(x) for x in volume_shape)
         self.flush_interval_s = float(flush_interval_s)
         if not isinstance(trajectory_json, str):
             trajectory_json = json.dumps(trajectory_json)
-        comp: dict[str, Any] = {}
-        if compression == "lzf":
-            comp = {"compression": "lzf", "shuffle": True}
-        elif compression == "gzip":
-            comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-        elif compression.startswith("blosc-"):
-            try:
-                import hdf5plugin
-            except ImportError:
-                raise WriterError(
-                    f"compression = {compression!r}: needs the hdf5plugin package (not installed)"
-                ) from None
-            cname = compression.split("-", 1)[1]
-            comp = dict(
-                hdf5plugin.Blosc(
-                    cname=cname,
-                    clevel=1 if cname == "zstd" else 5,
-                    shuffle=hdf5plugin.Blosc.SHUFFLE,
-                )
-            )
+        comp = _dataset_filters(compression)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.failed: WriteError | None = None
         self.outcome = ""
         self._f: h5py.File | None = None
         self._ds: dict[str, h5py.Dataset] = {}
         self._reserve = reserve_path(self.path)
-        try:
-            with open(self._reserve, "wb") as r:
-                try:
-                    os.posix_fallocate(r.fileno(), 0, RESERVE_BYTES)
-                except OSError as e:
-                    if e.errno not in (_errno.EINVAL, _errno.EOPNOTSUPP):
-                        raise
-                    r.write(bytes(RESERVE_BYTES))  # a file system without fallocate
-                    r.flush()
-                    os.fsync(r.fileno())
-        except OSError as e:
-            with contextlib.suppress(OSError):
-                self._reserve.unlink()
-            raise WriteError(
-                self.path, e.strerror or str(e), "reserving room to close it", e.errno
-            ) from None
+        self._take_reserve()
         try:
             f = self._f = h5py.File(self.path, "w", libver="latest")
             a = f.attrs
@@ -209,23 +206,7 @@ class ExperimentWriter:
             if calibration_json is not None and not isinstance(calibration_json, str):
                 calibration_json = json.dumps(calibration_json)
             a["calibration"] = calibration_json or "{}"  # layout.ATTRS_ADDED_IN_MINOR
-            self._ds: dict[str, h5py.Dataset] = {}
-            for name, (dtype, shape, units) in LAYOUT.items():
-                if shape is None:
-                    row = self.volume_shape
-                    chunks = (1, *row)
-                    opts = comp
-                else:
-                    row = shape
-                    chunks = (ROW_CHUNK if name != "events" else 256, *row)
-                    opts = {}
-                d = f.create_dataset(
-                    name, shape=(0, *row), maxshape=(None, *row), dtype=dtype, chunks=chunks, **opts
-                )
-                d.attrs["units"] = units if isinstance(units, str) else list(units)
-                if name in NOTES:
-                    d.attrs["note"] = NOTES[name]
-                self._ds[name] = d
+            self._create_datasets(f, comp)
             self._t0_ns = int(a["created_monotonic_ns"])
             annotate_nexus(f, rig_config_text, self.volume_shape)
             f.swmr_mode = True
@@ -245,6 +226,48 @@ class ExperimentWriter:
         self.rows = {s: 0 for s in STREAMS}
         self.closed = False
         self.status = "recording"
+
+    # ------------------------------------------------------------------ creation
+    def _take_reserve(self) -> None:
+        """The room close() gives back after a full disk; taken before the file, so that a disk
+        too full for it refuses the experiment before anything is written."""
+        try:
+            with open(self._reserve, "wb") as r:
+                try:
+                    os.posix_fallocate(r.fileno(), 0, RESERVE_BYTES)
+                except OSError as e:
+                    if e.errno not in (_errno.EINVAL, _errno.EOPNOTSUPP):
+                        raise
+                    r.write(bytes(RESERVE_BYTES))  # a file system without fallocate
+                    r.flush()
+                    os.fsync(r.fileno())
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                self._reserve.unlink()
+            raise WriteError(
+                self.path, e.strerror or str(e), "reserving room to close it", e.errno
+            ) from None
+
+    def _create_datasets(self, f: h5py.File, comp: dict[str, Any]) -> None:
+        """Every dataset of the layout, empty, before the first append: the file can switch to
+        SWMR mode only once they all exist, and a reader or a crash then sees the whole layout."""
+        self._ds: dict[str, h5py.Dataset] = {}
+        for name, (dtype, shape, units) in LAYOUT.items():
+            if shape is None:
+                row = self.volume_shape
+                chunks = (1, *row)
+                opts = comp
+            else:
+                row = shape
+                chunks = (ROW_CHUNK if name != "events" else 256, *row)
+                opts = {}
+            d = f.create_dataset(
+                name, shape=(0, *row), maxshape=(None, *row), dtype=dtype, chunks=chunks, **opts
+            )
+            d.attrs["units"] = units if isinstance(units, str) else list(units)
+            if name in NOTES:
+                d.attrs["note"] = NOTES[name]
+            self._ds[name] = d
 
     # ------------------------------------------------------------------ appends
     def _push(self, stream: str, values: dict[str, Any]) -> None:

@@ -94,6 +94,15 @@ class NetFTMock:
         self.ft_sequence_start = int(ft_sequence_start)
         self.threshold_n = threshold_n
         self.can = (can_interface or "virtual", can_channel, can_base_id) if can_channel else None
+        self._init_sensor_model(seed, device_bias)
+        self.served_calibration = dict(served_calibration or {})
+        self._lock = threading.Lock()
+        self._init_faults(faults)
+        self._init_stream_state()
+
+    def _init_sensor_model(self, seed: int, device_bias: tuple | None) -> None:
+        """The box's bias, noise and count conversion, drawn from `seed` so a run replays; the
+        Python-float copies serve reading(), where numpy's per-call cost dominated."""
         rng = np.random.default_rng(seed)
         if device_bias is None:
             device_bias = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 0.5e-3, 3)])
@@ -111,14 +120,19 @@ class NetFTMock:
             int(math.ceil(r * c * 1.5 / 32767))
             for r, c in zip(self._range, self._to_counts, strict=True)
         )
-        self.served_calibration = dict(served_calibration or {})
-        self._lock = threading.Lock()
+
+    def _init_faults(self, faults: dict) -> None:
+        """The constructor's faults go through set_faults(): checked as later ones are."""
         self._faults = dict.fromkeys(FAULTS, 0)
         self._stall_until = 0
         self._hold_until = 0
         self._rdt_jump = 0
         self._inject: list[bytes] = []
         self.set_faults(**faults)
+
+    def _init_stream_state(self) -> None:
+        """As the box powers up: streaming, bias and the services change these from here on, and
+        `stats` counts from zero."""
         self._tare = np.zeros(6, dtype=np.int64)
         self._tare_i = (0,) * 6  # the same, as Python ints for reading()
         self._latched = False
