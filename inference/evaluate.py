@@ -21,9 +21,10 @@ def predict(model, dataset, device="cpu", batch: int = 32) -> tuple[np.ndarray, 
 
     model.eval()
     ys, ps = [], []
-    for x, y in DataLoader(dataset, batch_size=batch, shuffle=False):
-        ps.append(model(x.to(device)).float().cpu())
-        ys.append(y)
+    with torch.no_grad():  # inference only: no graph kept (and .numpy() needs none)
+        for x, y in DataLoader(dataset, batch_size=batch, shuffle=False):
+            ps.append(model(x.to(device)).float().cpu())
+            ys.append(y)
     if not ys:
         return np.zeros(0, np.float32), np.zeros(0, np.float32)
     return torch.cat(ys).numpy(), torch.cat(ps).numpy()
