@@ -265,8 +265,10 @@ class Recorder:
         for stream in self._queues:  # what was queued will never be written
             self._drain(stream)
 
-    def close(self, status: str = "complete") -> dict:
-        """Write every sample already received, then close the file with `status`."""
+    def close(self, status: str = "complete", devices: dict | None = None) -> dict:
+        """Write every sample already received, then close the file with `status`; `devices`
+        (the devices' own counters) is stored whole beside the streams' in the `counters`
+        attribute, under "devices" (an event's 480 bytes cut it short)."""
         self._closing.set()
         self._wake.set()
         if self._thread is not None:
@@ -291,6 +293,8 @@ class Recorder:
                 if stream in kept and "written" in c:
                     c["lost"] = max(0, c["received"] - c["rejected"] - kept[stream])
                     c["written"] = kept[stream]
+        if devices is not None:
+            counters["devices"] = devices
         self.writer.close(status, counters)
         return counters
 

@@ -72,6 +72,16 @@ class DepthRefused(Tripped):
     """A MOV target past the surface window (rig.guards.DepthGuard): refused, latch set."""
 
 
+def _devices_summary(devices: dict) -> str:
+    """The `devices` event: each device's non-zero counters, as far as an event's 480 bytes
+    hold them; all of them are in the file's `counters` attribute, under "devices"."""
+    parts = []
+    for name, c in devices.items():
+        nonzero = {k: v for k, v in c.items() if v} if isinstance(c, dict) else c
+        parts.append(f"{name} {json.dumps(nonzero, default=str)}")
+    return "all in the counters attribute, 'devices'; non-zero: " + "; ".join(parts)
+
+
 def check_space(cfg: Config, out_dir: Path, plan: ExperimentPlan, has_sensor: bool) -> None:
     """SessionError (naming the folder, free and needed bytes) when the experiment's file would
     not fit in out_dir."""
@@ -481,8 +491,9 @@ class Procedure:
         if rec is None:
             return
         with deferred():  # a signal never cuts the file's closing short
-            rec.put_event(time.monotonic_ns(), "devices", json.dumps(self.devices.counters()))
-            counters = rec.close(status)
+            devices = self.devices.counters()
+            rec.put_event(time.monotonic_ns(), "devices", _devices_summary(devices))
+            counters = rec.close(status, devices=devices)
         result.counters = counters
         result.volumes = int(counters["volume"]["written"])
         result.wrenches = int(counters["wrench"]["written"])

@@ -144,6 +144,11 @@ def test_events_trajectory_and_config_are_stored(recorded):
     e, r = recorded["exp"], recorded["result"]
     kinds = [k for _, k, _ in e.events]
     assert kinds[0] == "start" and "devices" in kinds
+    # every device counter whole (an event's 480 bytes cut the JSON short before)
+    devices = e.counters["devices"]
+    assert set(devices) >= {"ftsensor", "oct"}, devices
+    assert devices["ftsensor"]["received"] > 0 and "refused" in devices["ftsensor"]
+    assert devices["oct"]["received"] > 0 and "repeated" in devices["oct"]
     traj = e.trajectory
     assert traj["kind"] == "sine" and traj["plan"]["index"] == 0
     assert traj["plan"]["depth_mm"] == pytest.approx(r.plan.depth_mm)
