@@ -61,10 +61,13 @@ def find_contact(
             leased_move(
                 hx, end, lease=lease_mm(proc.cfg["safety"], s["approach_speed"]),
                 lever_mm=proc.lever_mm, check=lambda: proc.check_latch("approach"),
-                until=touching, timeout_s=travel / s["approach_speed"] + 5.0,
+                until=touching, timeout_s=3.0 * travel / s["approach_speed"] + 10.0,
             )  # fmt: skip
-        except MotionTimeout:
-            pass  # judged below: no contact on the way
+        except (
+            MotionTimeout
+        ) as e:  # a loaded host steps the leases slowly: say so, not "no contact"
+            if not touching():
+                raise SessionError(f"contact search: {e}") from e
         # at the window's end: the force of the last steps may still be on its way (a loaded
         # host delays the wrench stream; a stream that has stopped trips its watchdog first)
         sf = proc.cfg["safety"]

@@ -33,7 +33,13 @@ from tests._session_helpers import (
 pytestmark = pytest.mark.integration
 
 CONTACT_SEARCH = {"session": {"approach_height_mm": 1.0, "approach_speed": 1.0}}
-DEEP = {"session": {"depth_min_mm": 2.5}}  # a sine that stays over 1 mm deep for seconds
+# a slow sine that stays over 1 mm deep for seconds: a box re-zeroed every 20 ms then reads what
+# changed in 20 ms, under the plausibility floor (at a fast sine that change can pass the floor:
+# the bias-step check is what catches it there, test above)
+DEEP = {
+    "session": {"depth_min_mm": 2.5, "sine_freq_min_hz": 0.1, "sine_freq_max_hz": 0.12},
+    "safety": {"implausible_s": 0.6},
+}
 
 
 class Attacker:
@@ -106,7 +112,9 @@ def test_a_bias_command_from_another_host_mid_trajectory_stops_the_hexapod(rig, 
     assert "a bias command reached the box" in s.results[0].trip.detail
     cmds = [(t, c) for t, c in rig.hexapod.command_log if t >= attacker.t_first_ns]
     assert any(c == "#24" for _, c in cmds), cmds[:10]
-    assert s.results[0].trip.t_ns >= attacker.t_first_ns
+    # the trip's time is the zeroed record's acquisition time (de-jittered), which may lie up to
+    # a sample period and the transport's jitter before the datagram that zeroed it was sent
+    assert s.results[0].trip.t_ns >= attacker.t_first_ns - 20_000_000
 
 
 def test_with_the_bias_check_gone_the_contact_search_ends_at_the_surface_window(rig, tmp_path):
