@@ -55,11 +55,15 @@ class IndentationCheck:
     """The tip deeper than `depth_mm` past the found surface for `hold_s`, with a tip force that
     does not answer the indentation: implausible. Two signatures, over that window:
 
-    - the force stays below `floor_n` throughout (a sensor zeroed once, at rest);
-    - the tip travels at least TRAVEL_MM deeper or shallower while the force changes by less
-      than `floor_n` (a sensor re-zeroed again and again reads a constant: its old tare's
-      offset, which can look like a real force). Any tissue this rig pushes answers 0.3 mm of
-      travel at 1 mm depth with tens of mN.
+    - the force's median stays below `floor_n` (a sensor zeroed once, at rest);
+    - the tip travels at least TRAVEL_MM deeper or shallower while the force, fitted as a line
+      against the depth, changes by less than `floor_n` per TRAVEL_MM (a sensor re-zeroed again
+      and again reads a constant: its old tare's offset, which can look like a real force). Any
+      tissue this rig pushes answers 0.3 mm of travel at 1 mm depth with tens of mN.
+
+    Fits and medians, not a window's extremes: one sample's noise (a few mN per axis on a
+    Nano43) must neither hide a dead reading nor fake one, and the max-min swing of a window of
+    noise alone reaches the floor often enough to miss a re-zeroed box now and then.
 
     Only fresh force readings count: a pose sampled while the wrench stream has not moved on
     (a stall, judged by the stale-stream watchdog) restarts the window. update() returns the
@@ -92,14 +96,8 @@ class IndentationCheck:
         held = w[-1][0] - w[0][0]
         if held < self.hold_ns:
             return None
-        depths, forces = [d for _, d, _ in w], [f for _, _, f in w]
-        travel, swing = max(depths) - min(depths), max(forces) - min(forces)
-        if max(forces) < self.floor_n:
-            why = f"|F_tip| below {self.floor_n:g} N"
-        elif travel >= self.TRAVEL_MM and swing < self.floor_n:
-            why = (f"|F_tip| changing by {swing:.4f} N < {self.floor_n:g} N while the tip "
-                   f"travelled {travel:.3f} mm")  # fmt: skip
-        else:
+        why = self._implausible(np.array([d for _, d, _ in w]), np.array([f for _, _, f in w]))
+        if why is None:
             return None
         self.count += 1
         self._window.clear()
@@ -108,6 +106,20 @@ class IndentationCheck:
             f"(safety.implausible_depth_mm = {self.depth_mm:g} mm): the force reading "
             "cannot be right (a re-zeroed or failing sensor)"
         )
+
+    def _implausible(self, depths: np.ndarray, forces: np.ndarray) -> str | None:
+        if float(np.median(forces)) < self.floor_n:
+            return f"|F_tip| below {self.floor_n:g} N"
+        travel = float(depths.max() - depths.min())
+        if travel < self.TRAVEL_MM:
+            return None
+        d = depths - depths.mean()
+        slope = float(d @ (forces - forces.mean()) / (d @ d))  # least squares, N per mm
+        answered = abs(slope) * self.TRAVEL_MM
+        if answered >= self.floor_n:
+            return None
+        return (f"|F_tip| changing by {answered:.4f} N per {self.TRAVEL_MM:g} mm "
+                f"(< {self.floor_n:g} N) while the tip travelled {travel:.3f} mm")  # fmt: skip
 
 
 class DepthGuard:

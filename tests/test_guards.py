@@ -54,6 +54,27 @@ def test_a_force_that_does_not_follow_the_travel_is_implausible_even_if_it_looks
     assert found and "while the tip travelled" in found
 
 
+def test_a_re_zeroed_reading_is_caught_through_sensor_noise_and_noisy_tissue_is_not():
+    """The failure a window's max-min swing had: a noise spike of a few mN made a dead reading
+    look as if it answered the travel. A fit against depth sees through it, both ways."""
+    rng = np.random.default_rng(7)
+    ms = 1_000_000
+    for trial in range(200):  # 40 ms poses, 0.88 mm/s descent, 6 mN of noise on |F|
+        check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.6)
+        dead = tissue = None
+        for i in range(20):
+            depth = 1.05 + 0.035 * i
+            noise = float(rng.normal(0.0, 0.006))
+            dead = dead or check.update(40 * ms * i, depth, 0.16 + noise, i)
+        assert dead and "per 0.3 mm" in dead, trial
+        check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.6)
+        for i in range(20):  # the same noise on a tissue of 0.15 N/mm, soft for this rig
+            depth = 1.05 + 0.035 * i
+            noise = float(rng.normal(0.0, 0.006))
+            tissue = tissue or check.update(40 * ms * i, depth, 0.15 * depth + noise, i)
+        assert tissue is None, (trial, tissue)
+
+
 def test_a_tissue_that_answers_the_travel_and_a_stalled_reading_are_not_implausible():
     check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.4)
     ms = 1_000_000
