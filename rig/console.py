@@ -94,9 +94,20 @@ def report_limit(
                 f"{r.trip.detail}; #24 sent, trajectory aborted, event and status recorded",
                 markup=False,
             )
+    doubted = [r for r in results if r.trip is not None and r.trip.cause in DOUBTING_CAUSES]
+    for r in doubted:
+        console.print(
+            f"the force reading was doubted in experiment {r.index:03d}: {r.trip.cause}: "
+            f"{r.trip.detail}; #24 sent; its force labels are not to be trusted",
+            markup=False,
+        )
     stops = [r for r in results if r.status == f"stopped: {safety.FORCE_LIMIT}"]
     if not sensor:
         console.print("no force sensor: the session was protected by the estimator alone")
+    elif doubted:
+        console.print(
+            f"the force limit ({limit:g} N) was not reached by readings that were doubted"
+        )
     elif stops:
         for r in stops:
             detail = r.trip.detail if r.trip else ""
@@ -108,6 +119,28 @@ def report_limit(
     elif results:
         peak = max(r.peak_n for r in results)
         console.print(f"the force limit ({limit:g} N) was not reached (peak {peak:.3f} N)")
+
+
+# stops that say the force reading may be wrong: "not reached" would vouch for it
+DOUBTING_CAUSES = (safety.SENSOR_REZEROED, safety.IMPLAUSIBLE_FORCE, safety.DEPTH_LIMIT,
+                   safety.ESTIMATE_DISAGREES)  # fmt: skip
+
+
+def report_sensor_link(console: Console, results: Sequence[ExperimentResult]) -> None:
+    """What reached the force sensor's socket besides the box's records: datagrams from another
+    source and ICMP refusals, summed over the experiments (each file has its own counts)."""
+    totals = {"foreign": 0, "refused": 0}
+    for r in results:
+        sensor = r.counters.get("devices", {}).get("ftsensor", {})
+        for k in totals:
+            v = sensor.get(k, 0)
+            totals[k] += int(v) if isinstance(v, int) else 0
+    if any(totals.values()):
+        console.print(
+            f"force sensor link: {totals['foreign']} datagrams from another source dropped, "
+            f"{totals['refused']} ICMP refusals (port unreachable) counted; see docs/threat-model.md",
+            markup=False,
+        )
 
 
 def report_failures(console: Console, failures: Sequence[str], shown: int = 5) -> None:

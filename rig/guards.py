@@ -12,13 +12,18 @@ with what is known without the sensor:
   near zero for a while: the force cannot be right.
 - `DepthGuard`: no MOV puts the tip deeper past the surface than the deepest experiment plus a
   window, whatever the force says (the trajectory, the contact search and a retract alike).
+- `EstimateAgreement`: with an estimator beside the sensor, two readings of one force that do
+  not share a part; a lasting disagreement means one of them is wrong.
 
 Each is cheap enough for its caller's thread: the bias check runs on every record in the force
-receive thread, the others on each commanded target or measured pose.
+receive thread, the agreement check keeps a reading per record there and judges each estimate
+in the bus thread, the others run on each commanded target or measured pose.
 """
 
 from __future__ import annotations
 
+import collections
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -158,3 +163,71 @@ class DepthGuard:
                     f"(limit {self.limit_mm:g} mm: session.depth_max_mm + "
                     "safety.surface_window_mm)")  # fmt: skip
         return None
+
+
+class EstimateAgreement:
+    """The sensor's tip force and the estimator's (from the OCT volumes alone) are two readings
+    of one force with no part in common: a re-zeroed or failing sensor and an estimator gone
+    wrong both show as a lasting disagreement. |estimate - measured| over `limit_n` for every
+    estimate across `hold_s` is a stop; a non-finite estimate disagrees.
+
+    The measured force is the one at the estimate's volume time (`t_ns` of its newest volume):
+    the estimate arrives its latency late, and comparing with the force on its arrival would
+    blame that lag. No reading within MATCH_NS of that time (a stall, or an estimate older than
+    the history): no judgement, the stale-stream watchdogs see to stalls.
+
+    Only an estimator validated on this rig's material can be held to a limit (an untrained or
+    foreign model disagrees all the time), so the session arms this check only when
+    `safety.disagree_n` is set."""
+
+    HISTORY = 2048  # tip force readings kept (4 s at 500 Hz)
+    MATCH_NS = 20_000_000
+
+    def __init__(self, limit_n: float, hold_s: float):
+        self.limit_n = float(limit_n)
+        self.hold_ns = int(float(hold_s) * 1e9)
+        self._recent: collections.deque[tuple[int, float]] = collections.deque(maxlen=self.HISTORY)
+        self._since: int | None = None  # volume time of the first estimate of a disagreement
+        self.judged = 0
+        self.disagreeing = 0
+        self.count = 0  # trips
+
+    def record(self, t_ns: int, force_n: float) -> None:
+        """A tip force reading (the force receive thread; one deque append, atomic)."""
+        self._recent.append((t_ns, force_n))
+
+    def measured_at(self, t_ns: int) -> float | None:
+        """The reading nearest `t_ns`, or None when none lies within MATCH_NS of it."""
+        best, best_dt = None, self.MATCH_NS + 1
+        for t, f in reversed(self._recent.copy()):  # copy(): one C call, safe beside record()
+            dt = abs(t - t_ns)
+            if dt < best_dt:
+                best, best_dt = f, dt
+            elif t < t_ns:
+                break  # older readings only move further away
+        return best
+
+    def update(self, t_ns: int, estimate_n: float) -> str | None:
+        """Judge one estimate of the volume acquired at `t_ns`: the trip's detail, else None."""
+        measured = self.measured_at(int(t_ns))
+        if measured is None:
+            return None
+        self.judged += 1
+        gap = abs(float(estimate_n) - measured)
+        if gap <= self.limit_n and math.isfinite(measured):  # NaN: never "agrees"
+            self._since = None
+            return None
+        self.disagreeing += 1
+        if self._since is None or t_ns < self._since:
+            self._since = int(t_ns)
+        held = int(t_ns) - self._since
+        if held < self.hold_ns:
+            return None
+        self.count += 1
+        self._since = None
+        return (
+            f"estimated {float(estimate_n):.4f} N against {measured:.4f} N measured at the "
+            f"volume's time, apart by more than safety.disagree_n = {self.limit_n:g} N for "
+            f"{held / 1e9:.2f} s: the sensor or the estimator is wrong (a re-zeroed box, a "
+            "failing sensor, a model that does not fit this tissue)"
+        )

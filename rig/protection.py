@@ -29,7 +29,7 @@ from recorder.transform import ForceChain
 from rig import bus, safety
 from rig.config import Config
 from rig.devices import RigDevices
-from rig.guards import BiasStepCheck
+from rig.guards import BiasStepCheck, EstimateAgreement
 from rig.safety import EstimateMonitor, ForceLimitMonitor, StopLatch, Trip, Watchdog
 
 WrenchDownstream = Callable[[Any, Any, Any, float], Any]
@@ -135,6 +135,11 @@ class SafetyPath:
             stale_stop=s["estimate_stop"],
             downstream=on_estimate,
         )
+        if monitor is not None and s["disagree_n"] > 0:
+            # two readings of one force that share no part (rig.guards.EstimateAgreement)
+            estimates.agreement = monitor.agreement = EstimateAgreement(
+                s["disagree_n"], s["disagree_s"]
+            )
         frozen = FrozenPicture(latch, s["volume_stale_periods"], stop=estimates.enabled)
         devices.oct.add_listener(frozen)
         path = cls(latch, watchdog, estimates, monitor, chain, log)
@@ -218,6 +223,10 @@ class SafetyPath:
             "watchdog_own_stalls": self.watchdog.own_stalls,
             "latch_callback_errors": len(self.latch.callback_errors),
         }
+        agreement = self.estimates.agreement
+        if agreement is not None:
+            out.update(estimates_judged=agreement.judged,
+                       estimates_disagreeing=agreement.disagreeing)  # fmt: skip
         m = self.monitor
         if m is not None:
             out.update(wrench_samples=m.samples, wrench_over_limit=m.over_limit,

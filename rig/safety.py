@@ -29,8 +29,9 @@ WRENCH_FAULT = "wrench stream fault"  # repeated implausible sequence numbers fr
 STALE_VOLUME = "stale volume stream"
 FROZEN_VOLUME = "frozen volume stream"  # one payload repeated (rig.protection.FrozenPicture)
 STALE_ESTIMATE = "stale estimate stream"
+ESTIMATE_DISAGREES = "estimate disagrees with the measured force"  # rig.guards.EstimateAgreement
 HEXAPOD_ERROR = "hexapod error"
-ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE)
+ESTIMATE_CAUSES = (ESTIMATE_LIMIT, PREDICT_LIMIT, STALE_ESTIMATE, ESTIMATE_DISAGREES)
 OPERATOR = "operator"
 SENSOR_REZEROED = "force sensor re-zeroed"  # a bias command reached the box (rig.guards)
 IMPLAUSIBLE_FORCE = "force implausible for the indentation"  # rig.guards.IndentationCheck
@@ -181,6 +182,7 @@ class ForceLimitMonitor:
         self.downstream = downstream
         self.on_wrench = on_wrench
         self.bias_check: Callable[[Any], bool] | None = None  # rig.guards.BiasStepCheck
+        self.agreement: Any = None  # rig.guards.EstimateAgreement: keeps each reading
         self.armed = True
         self.peak_n = 0.0
         self.samples = 0
@@ -235,6 +237,8 @@ class ForceLimitMonitor:
         self.samples += 1
         if f > self.peak_n:
             self.peak_n = f
+        if self.agreement is not None:
+            self.agreement.record(sample.t_ns, f)
         if self.on_wrench is not None:
             self.on_wrench(sample.t_recv_ns)
         if self.downstream is not None:
@@ -418,6 +422,7 @@ class EstimateMonitor:
         self.last_error: Exception | None = None
         self.last: dict | None = None
         self.first = threading.Event()  # set by the first estimate
+        self.agreement: Any = None  # rig.guards.EstimateAgreement, when safety.disagree_n is set
         self._seen = None
         if watchdog is not None and self.stale_stop:
             self._seen = watchdog.watch("estimate", STALE_ESTIMATE, period_s, stale_periods)
@@ -443,6 +448,8 @@ class EstimateMonitor:
                         f"(horizon {horizon}, model {header.get('model', '?')})",
                         t_recv,
                     )
+            if horizon == 0 and self.agreement is not None and not self.suspended:
+                self._judge_agreement(header, force, t_recv)
             self.last = header
             self.first.set()
             if self.downstream is not None:
@@ -452,6 +459,18 @@ class EstimateMonitor:
             self.last_error = e
         finally:
             self.processed += 1
+
+    def _judge_agreement(self, header: dict, force: float, t_recv: int) -> None:
+        """The estimate against the measured force at its volume's time (not while resting:
+        the retraction's lagging estimates disagree by design)."""
+        detail = self.agreement.update(int(header["t_ns"]), force)
+        if detail is not None and not self.latch.is_set():
+            self.latch.trip(
+                ESTIMATE_DISAGREES,
+                f"{detail}; frame_index {header.get('frame_index')}, model "
+                f"{header.get('model', '?')}",
+                t_recv,
+            )
 
     def wait_processed(self, count: int, timeout: float) -> bool:
         """Wait until `count` estimates have been fully handled (e.g. the one that tripped)."""

@@ -397,6 +397,14 @@ class Safety(SectionBase):
     bias_band_n: float = setting(
         0.015, "see bias_step_n (torques: this x 0.1 m)", "N", positive(1)
     )  # fmt: skip
+    disagree_n: float = setting(
+        0.0, "with an estimator beside the force sensor: the estimate and the measured tip "
+        "force apart by more than this for disagree_s is a stop (a re-zeroed or failing sensor, "
+        "or a model gone wrong); 0: off. Set it to a few times the model's error on this rig "
+        "(`rig evaluate`), never for an untrained model",
+        "N", non_negative(36),
+    )  # fmt: skip
+    disagree_s: float = setting(0.5, "see disagree_n", "s", positive(10))
 
 
 @dataclass(frozen=True, eq=False)

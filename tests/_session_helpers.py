@@ -187,7 +187,7 @@ class ControlledMockRig:
     """The mock rig in its own process (`rig mock --control-stdin`) with the faces of the
     in-process MockRig that the session tests use: `config()`, `endpoints`, `truth_path`,
     `hexapod.pose_at / .command_log / .drop_clients()`, `netft.set_faults()`, `oct.close()`,
-    `truth.flush()`.
+    `world.tip_force_at()`, `truth.flush()`.
 
     In the session's interpreter the mock's 500 Hz and 60 Hz threads take the GIL from the
     session's receive threads (together more than one core in a slow spell of a shared machine);
@@ -226,6 +226,7 @@ class ControlledMockRig:
         self.netft = _Remote(self, "netft")
         self.oct = _Remote(self, "oct")
         self.truth = _Remote(self, "truth")
+        self.world = _Remote(self, "world")
 
     def _read(self) -> None:
         for line in self._proc.stdout:

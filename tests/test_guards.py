@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from rig.guards import BiasStepCheck, DepthGuard, IndentationCheck
+from rig.guards import BiasStepCheck, DepthGuard, EstimateAgreement, IndentationCheck
 from rig.motion import leased_move
 
 GRAVITY_AND_OFFSET = (0.04, -0.03, -0.135, 1.2e-3, -0.8e-3, 0.1e-3)  # a raw record at rest
@@ -161,3 +161,31 @@ def test_a_leased_move_stops_commanding_once_check_raises_or_until_holds(monkeyp
     pose = leased_move(hx2, [0, 0, -5, 0, 0, 0], lease=0.3, lever_mm=50.0, check=lambda: None,
                        until=lambda: hx2.pose[2] < -1.0)  # fmt: skip
     assert -1.2 < pose[2] < -1.0 and abs(hx2.moves[-1][0][2] - pose[2]) <= 0.3 + 0.05
+
+
+def test_an_estimate_is_compared_with_the_force_measured_at_its_volume_time_not_on_arrival():
+    agree = EstimateAgreement(limit_n=0.2, hold_s=0.3)
+    ms = 1_000_000
+    for k in range(1000):  # 2 s of readings at 500 Hz: a ramp of 0.5 N/s
+        agree.record(2 * ms * k, 0.5 * (2 * ms * k) / 1e9)
+    assert agree.measured_at(1000 * ms) == pytest.approx(0.5)
+    assert agree.measured_at(5000 * ms) is None  # nothing within 20 ms: no judgement
+    for i in range(20):  # estimates of volumes 60 ms old: right about their time, not "now"
+        t = 1000 * ms + 50 * ms * i
+        assert agree.update(t, 0.5 * t / 1e9 + 0.05) is None
+    assert agree.judged == 20 and agree.disagreeing == 0
+
+
+def test_a_lasting_disagreement_trips_a_short_one_does_not_and_nan_never_agrees():
+    agree = EstimateAgreement(limit_n=0.2, hold_s=0.3)
+    ms = 1_000_000
+    for k in range(1500):
+        agree.record(2 * ms * k, 0.0)  # a re-zeroed sensor: nothing, at any depth
+    assert agree.update(100 * ms, 0.6) is None  # one disagreeing estimate: not yet
+    assert agree.update(200 * ms, 0.05) is None  # agreeing again: the hold restarts
+    assert agree.update(300 * ms, 0.6) is None
+    assert agree.update(500 * ms, 0.6) is None
+    detail = agree.update(600 * ms, 0.7)
+    assert detail and "safety.disagree_n = 0.2 N for 0.30 s" in detail and agree.count == 1
+    assert agree.update(1000 * ms, math.nan) is None
+    assert agree.update(1400 * ms, math.nan) is not None  # an estimator that says NaN

@@ -4,8 +4,9 @@ The attacker is another socket on this host sending the RDT bias command (0x0042
 every 20 ms, as anyone who reaches a real box can. A zeroed sensor reads no force at any depth,
 so the force limit alone is blind; each test here takes away the guards before it to show that
 the next one holds by itself: the bias signature in the raw stream, then the geometry (the
-contact search's window past the expected surface) and the plausibility of force against
-indentation. Judged against the mock's truth: its true tip force and indentation.
+contact search's window past the expected surface), the plausibility of force against
+indentation, and an estimator that disagrees with the sensor. Judged against the mock's truth:
+its true tip force and indentation.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pytest
 
 from drivers.ftsensor import codec
 from mocks.truth import open_truth
+from rig import bus
 from rig.devices import SessionError
 from tests._session_helpers import (
     LIGHT_OCT,
@@ -162,3 +164,78 @@ def test_with_the_bias_check_gone_deep_with_no_force_is_an_implausible_force_sto
     assert [r.status for r in s.results] == ["stopped: force implausible for the indentation"]
     force, indentation = _truth_after(rig, attacker.t_first_ns)
     assert force.max() < s.cfg["safety"]["force_limit_n"], force.max()
+
+
+class OracleEstimator:
+    """An estimator that is always right: it publishes the mock's true tip force, 40 ms after
+    the time it names (a real one's latency), on its own estimate endpoint at 30 Hz. It stands
+    in for a model validated on this tissue, so that what is tested is the agreement check."""
+
+    LAG_NS = 40_000_000
+
+    def __init__(self, rig):
+        self.rig = rig
+        self.pub = bus.Publisher("tcp://127.0.0.1:0")
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(1 / 30):
+            t = time.monotonic_ns() - self.LAG_NS
+            force = float(np.linalg.norm(self.rig.world.tip_force_at(t_ns=t)))
+            self.pub.publish("estimate", bus.estimate_header(
+                self.sent, t, self.sent, 0, force, self.LAG_NS, "oracle"))  # fmt: skip
+            self.sent += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.pub.close()
+
+
+AGREEMENT = {"safety": {"disagree_n": 0.15, "disagree_s": 0.3}}
+
+
+def _only_the_agreement_check(session) -> None:
+    _without_bias_check(session)
+    session.devices.hexapod.pose_check = None  # no plausibility check either
+
+
+def _with_oracle(rig, tmp_path, attack: bool, duration_s: float):
+    oracle = OracleEstimator(rig)
+    attacker = Attacker(rig.endpoints["netft"]["udp"])
+
+    def on_start(session, plan):
+        if attack:
+            when(lambda: written(session) >= 40, attacker.start)
+
+    try:
+        bus_cfg = {"bus": {"estimate_endpoint": oracle.pub.endpoint}}
+        s = run_session(rig, tmp_path / "s", duration_s=duration_s,
+                        overrides=merged(PATIENT, AGREEMENT, bus_cfg), on_start=on_start,
+                        on_connected=_only_the_agreement_check, listen_bus=True)  # fmt: skip
+    finally:
+        attacker.close()
+        oracle.close()
+    return s, attacker, oracle
+
+
+def test_with_the_other_guards_gone_an_estimator_that_disagrees_stops_the_hexapod(rig, tmp_path):
+    s, attacker, oracle = _with_oracle(rig, tmp_path, attack=True, duration_s=8.0)
+    assert attacker.sent > 0 and oracle.sent > 0
+    assert [r.status for r in s.results] == ["stopped: estimate disagrees with the measured force"]
+    assert "model oracle" in s.results[0].trip.detail
+    cmds = [c for t, c in rig.hexapod.command_log if t >= attacker.t_first_ns]
+    assert "#24" in cmds, cmds[:10]
+    force, _ = _truth_after(rig, attacker.t_first_ns)
+    assert force.max() < s.cfg["safety"]["force_limit_n"], force.max()
+
+
+def test_an_estimator_that_agrees_with_the_sensor_lets_the_session_complete(rig, tmp_path):
+    s, _, oracle = _with_oracle(rig, tmp_path, attack=False, duration_s=5.0)
+    assert oracle.sent > 0
+    assert [r.status for r in s.results] == ["complete"], s.results[0].trip
+    agreement = s.safety.estimates.agreement
+    assert agreement.judged > 50 and agreement.count == 0, (agreement.judged, agreement.count)

@@ -21,6 +21,12 @@ def _pose_at(rig: Any, args: dict) -> list[float]:
     return [float(v) for v in rig.hexapod.pose_at(int(args["t_ns"]))]
 
 
+def _tip_force_at(rig: Any, args: dict) -> list[float]:
+    """The true tip force (N, the tip frame) at `t_ns`, no later than now: what the needle felt,
+    whatever the sensor said (a test's oracle estimator, a lab checking its own model)."""
+    return [float(v) for v in rig.world.tip_force_at(int(args["t_ns"]))]
+
+
 CONTROLS: dict[str, Callable[[Any, dict], Any]] = {
     "netft.set_faults": lambda rig, a: rig.netft.set_faults(**a),
     "oct.set_faults": lambda rig, a: rig.oct.set_faults(**a),
@@ -30,6 +36,7 @@ CONTROLS: dict[str, Callable[[Any, dict], Any]] = {
         [int(t), str(c)] for t, c in list(rig.hexapod.command_log)
     ],
     "hexapod.pose_at": _pose_at,
+    "world.tip_force_at": _tip_force_at,
     "truth.flush": lambda rig, a: None if rig.truth is None else rig.truth.flush(),
 }
 

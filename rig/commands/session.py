@@ -36,6 +36,7 @@ from rig.console import (
     named_operator,
     report_failures,
     report_limit,
+    report_sensor_link,
     summary_table,
     terminal_operator,
 )
@@ -549,6 +550,7 @@ def _report(console: Console, opts: SessionOptions, cfg, out_dir: Path,
     if results:
         console.print(summary_table(results, cfg["safety"]["force_limit_n"]))
     report_limit(console, results, cfg["safety"]["force_limit_n"], cfg["session"]["force_sensor"])
+    report_sensor_link(console, results)
     report_failures(console, failures)
     files = [r.path for r in results if r.path is not None]
     if files:
