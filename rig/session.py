@@ -74,6 +74,7 @@ class SessionOptions:
     lsl: bool = False  # run `rig lsl` beside the session (its bus as LSL outlets)
     lsl_wait_s: float | None = None  # with lsl: wait for an LSL inlet before any motion
     calibrate: tuple[str, ...] = ()  # rig.calibrate steps before the first experiment
+    first_index: int = 0  # --resume: the first experiment's number (after the earlier run's)
 
 
 class Session:
@@ -414,16 +415,17 @@ def make_plans(cfg: Config, opts: SessionOptions) -> list[ExperimentPlan]:
     session.depth_max_mm at the fastest allowed sine (the mock phantom passes the limit)."""
     hx = cfg["hexapod"]
     seed = opts.seed if opts.seed is not None else int(time.time())
+    first = int(opts.first_index)  # a resumed session: the longer session's later draws
     plans = plan_experiments(
         cfg["session"],
-        opts.experiments,
+        first + opts.experiments,
         opts.trajectory,
         opts.duration_s,
         seed,
         hx["max_velocity"],
         hx["max_acceleration"],
         hx["command_rate_hz"],
-    )
+    )[first:]
     if opts.demo_stop:
         plans[-1] = to_max_depth(plans[-1], cfg["session"], hx)
     return plans

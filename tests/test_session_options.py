@@ -33,10 +33,40 @@ def test_the_same_session_id_twice_is_refused_unless_overwrite_is_asked(tmp_path
     err = capsys.readouterr().err
     assert "already holds 1 experiment file(s) (exp-000.h5)" in err and "--overwrite" in err
     assert (folder / "exp-000.h5").read_bytes() == b"an earlier run's file"
-    from rig.commands.session import check_session_folder
+    from rig.commands.checks import check_session_folder
 
-    check_session_folder(tmp_path / "runs", "s1", overwrite=True)  # asked for: no refusal
-    check_session_folder(tmp_path / "runs", "s2", overwrite=False)  # a new folder
+    assert check_session_folder(tmp_path / "runs", "s1", overwrite=True) == 0  # asked for
+    assert check_session_folder(tmp_path / "runs", "s2", overwrite=False) == 0  # a new folder
+
+
+def test_resume_numbers_the_new_experiments_after_the_last_file_and_refuses_nonsense(tmp_path):
+    from rig.cli import UsageError
+    from rig.commands.checks import check_session_folder
+
+    folder = tmp_path / "runs" / "s1"
+    folder.mkdir(parents=True)
+    for name in ("exp-000.h5", "exp-001.h5", "exp-004.h5", "exp-notes.h5"):
+        (folder / name).write_bytes(b"kept")
+    assert check_session_folder(tmp_path / "runs", "s1", False, resume=True) == 5
+    assert check_session_folder(tmp_path / "runs", "new", False, resume=True) == 0
+    with pytest.raises(UsageError, match="choose one"):
+        check_session_folder(tmp_path / "runs", "s1", True, resume=True)
+    with pytest.raises(UsageError, match="--resume needs --session-id"):
+        check_session_folder(tmp_path / "runs", None, False, resume=True)
+    with pytest.raises(UsageError, match="up to 4; 9996 more would pass the 10000"):
+        check_session_folder(tmp_path / "runs", "s1", False, resume=True, experiments=9996)
+    assert all((folder / n).read_bytes() == b"kept" for n in ("exp-000.h5", "exp-004.h5"))
+
+
+def test_a_resumed_session_draws_what_the_longer_session_would_have_drawn():
+    from rig.config import load
+    from rig.session import SessionOptions, make_plans
+
+    cfg = load()
+    whole = make_plans(cfg, SessionOptions(experiments=5, seed=11))
+    later = make_plans(cfg, SessionOptions(experiments=2, seed=11, first_index=3))
+    assert [p.index for p in later] == [3, 4]
+    assert later == whole[3:]
 
 
 def test_a_truth_file_where_nothing_can_be_written_is_a_bad_path(capsys):

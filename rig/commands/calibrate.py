@@ -71,7 +71,7 @@ def plan_text(action: str, cfg) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from rig.cli import UsageError
-    from rig.commands.session import writable_file
+    from rig.commands.checks import writable_file
     from rig.config import load
 
     if args.truth is not None and not args.mock:

@@ -56,7 +56,7 @@ def _check_port(name: str, port: int) -> None:
 def run(args: argparse.Namespace) -> int:
     from mocks.rig import SECTIONS, MockRig
     from rig.cli import UsageError
-    from rig.commands.session import writable_file
+    from rig.commands.checks import writable_file
     from rig.config import check_value, load
 
     ports = {

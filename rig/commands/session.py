@@ -18,10 +18,8 @@ from __future__ import annotations
 import argparse
 import errno
 import json
-import os
 import signal
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
@@ -30,6 +28,12 @@ from rich.console import Console
 from rig import bus
 from rig.children import EstimatorChild, LslChild, MockChild
 from rig.cli import UsageError
+from rig.commands.checks import (
+    check_run_size,
+    check_session_folder,
+    writable_file,
+    writable_folder,
+)
 from rig.config import ConfigError
 from rig.console import (
     Progress,
@@ -88,6 +92,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replace the experiment files of an earlier run with the same --session-id",
     )
     parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the experiment files of an earlier run with the same --session-id and add "
+        "--experiments more, numbered after them (with the same --seed, the draws the longer "
+        "session would have made)",
+    )
+    parser.add_argument(
         "--estimate",
         type=Path,
         metavar="CKPT",
@@ -125,61 +136,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def writable_folder(path: Path, flag: str) -> None:
-    """Refuses (OSError naming the path) a folder that cannot be created or written; creates none."""
-    probe = Path(path)
-    while not probe.exists() and probe.parent != probe:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise NotADirectoryError(errno.ENOTDIR, f"not a directory ({flag} {path})", str(probe))
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise PermissionError(errno.EACCES, f"cannot write here ({flag} {path})", str(probe))
-    try:  # access() says yes to root everywhere, /proc and read-only mounts included: try it
-        tempfile.TemporaryFile(dir=probe).close()
-    except OSError as e:
-        raise PermissionError(
-            e.errno or errno.EACCES, f"cannot write here ({flag} {path}: {e.strerror})", str(probe)
-        ) from e
-
-
-MAX_EXPERIMENTS = 10_000  # a session's plans are drawn up front: bounded
-MAX_DURATION_S = 3600.0  # one experiment's trajectory (one hour of 100 Hz targets)
-
-
-def check_run_size(experiments: int, duration_s: float) -> None:
-    """--experiments and --duration within their bounds (UsageError naming the value)."""
-    if not 1 <= experiments <= MAX_EXPERIMENTS:
-        raise UsageError(f"--experiments {experiments}: must be between 1 and {MAX_EXPERIMENTS}")
-    if not 0 < duration_s <= MAX_DURATION_S:  # (inf and nan fail this too)
-        raise UsageError(f"--duration {duration_s:g}: must be > 0 and <= {MAX_DURATION_S:g} s")
-
-
-def check_session_folder(out: Path, session_id: str | None, overwrite: bool) -> None:
-    """A --session-id whose folder already holds experiment files is refused (exit 2): a second
-    run would replace the first run's files. --overwrite says that is meant."""
-    if session_id is None or overwrite:
-        return
-    folder = Path(out) / session_id
-    found = sorted(p.name for p in folder.glob("exp-*.h5")) if folder.is_dir() else []
-    if found:
-        raise UsageError(
-            f"--session-id {session_id}: {folder} already holds {len(found)} experiment "
-            f"file(s) ({', '.join(found[:3])}{', ...' if len(found) > 3 else ''}); choose "
-            "another --session-id, or --overwrite to replace them"
-        )
-
-
-def writable_file(path: Path, flag: str) -> None:
-    """Refuses (OSError naming the path) a file that is a folder or whose folder cannot be made."""
-    p = Path(path)
-    if p.is_dir():
-        raise IsADirectoryError(errno.EISDIR, f"is a directory ({flag} names a file)", str(p))
-    writable_folder(p.parent, flag)
-
-
 def run(args: argparse.Namespace) -> int:
     check_run_size(args.experiments, args.duration)
-    check_session_folder(args.out, args.session_id, args.overwrite)
+    first_index = check_session_folder(
+        args.out, args.session_id, args.overwrite, args.resume, args.experiments
+    )
     if args.truth is not None and not args.mock:
         raise UsageError("--truth needs --mock (a real rig has no truth file)")
     if args.demo_stop and not args.mock:
@@ -224,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         lsl=args.lsl,
         lsl_wait_s=args.lsl_wait,
         calibrate=calibrate,
+        first_index=first_index,
     )
     # refused here, before anything connects, binds or is written: one line on stderr
     if args.estimate is not None and not args.estimate.is_file():
