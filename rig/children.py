@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from rig.config import ConfigPaths, config_args
 from rig.devices import SessionError
 
 LAYOUTS = ("auto", "split", "estimator", "off")  # [serve] core_layout
@@ -220,13 +221,12 @@ class Child:
 class MockChild(Child):
     """`python -m rig.cli mock` on ephemeral loopback ports; the ready line gives the endpoints."""
 
-    def __init__(self, config_path: Path | None, truth: Path | None, extra: Sequence[str] = ()):
+    def __init__(self, config_path: ConfigPaths, truth: Path | None, extra: Sequence[str] = ()):
         cmd = [sys.executable, "-m", "rig.cli", "mock", "--host", "127.0.0.1",
                "--hexapod-port", "0", "--no-serial", "--netft-udp-port", "0",
                "--netft-tcp-port", "0", "--netft-http-port", "0", "--oct-port", "0",
                "--exit-on-stdin-eof"]  # fmt: skip
-        if config_path is not None:
-            cmd += ["--config", str(config_path)]
+        cmd += config_args(config_path)
         if truth is not None:
             cmd += ["--truth", str(truth)]
         super().__init__("the mock rig", [*cmd, *extra], stdin_pipe=True)
@@ -248,15 +248,14 @@ class EstimatorChild(Child):
         checkpoint: Path,
         bus_in: str,
         bus_out: str,
-        config_path: Path | None = None,
+        config_path: ConfigPaths = None,
         device: str = "cpu",
         extra: Sequence[str] = (),
         core_layout_mode: str = "auto",
     ):
         cmd = [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(checkpoint),
                "--bus-in", bus_in, "--bus-out", bus_out, "--device", device, *extra]  # fmt: skip
-        if config_path is not None:
-            cmd += ["--config", str(config_path)]
+        cmd += config_args(config_path)
         super().__init__("the estimator", cmd, stop_signal=signal.SIGINT, die_with_parent=True)
         self.endpoint: str | None = None
         try:
@@ -323,14 +322,13 @@ class LslChild(Child):
         estimate_endpoint: str,
         session_id: str,
         devices: dict[str, str] | None = None,
-        config_path: Path | None = None,
+        config_path: ConfigPaths = None,
         wait_inlet_s: float | None = None,
     ):
         cmd = [sys.executable, "-m", "rig.cli", "lsl", "--bus", bus_endpoint,
                "--estimates", estimate_endpoint, "--session-id", session_id,
                "--wait-bus", f"{self.BUS_WAIT_S:g}"]  # fmt: skip
-        if config_path is not None:
-            cmd += ["--config", str(config_path)]
+        cmd += config_args(config_path)
         if wait_inlet_s is not None:
             cmd += ["--wait-inlet", f"{wait_inlet_s:g}"]
         for key, value in (devices or {}).items():

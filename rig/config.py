@@ -15,7 +15,8 @@ ConfigError naming the file like any other.
 A ConfigError carries `exit_code = 2`: `rig` prints it (one line per error) and exits 2 (see
 rig/cli.py).
 
-    load(path=None, overrides=None) -> Config     the default, the user file, then overrides
+    load(path=None, overrides=None) -> Config     the default, the user files, then overrides
+    add_config_option(parser)                     --config FILE, repeatable, merged in order
     cfg.hexapod.url == cfg["hexapod"]["url"]      typed sections that read as mappings too
     cfg.text, cfg.to_dict(), cfg.replace(hexapod={"url": ...})
 """
@@ -94,6 +95,7 @@ class ConfigError(ValueError):
         self.key, self.value, self.rule = key, value, rule
         self.errors: list[Problem] = [Problem(key, value, rule), *more]
         self.source = source
+        self.origins: dict[str, str] = {}  # "section.key" -> the file that set it (merge_files)
         super().__init__(key, value, rule)
 
     @classmethod
@@ -102,10 +104,16 @@ class ConfigError(ValueError):
         return cls(*first, more=more, source=source)
 
     def __str__(self) -> str:
-        where = f"{self.source}: " if self.source else ""
         return "\n".join(
-            f"config error: {where}{p.key} = {p.value!r}: {p.rule}" for p in self.errors
+            f"config error: {self._where(p.key)}{p.key} = {p.value!r}: {p.rule}"
+            for p in self.errors
         )
+
+    def _where(self, key: str) -> str:
+        """The file that set `key` (several files were merged), else the source."""
+        base = key.split("[", 1)[0]
+        src = self.origins.get(base) or self.origins.get(base.split(".", 1)[0]) or self.source
+        return f"{src}: " if src else ""
 
 
 RULES: dict[str, Rule] = settings.rules()  # ranges and choices, from the declarations
@@ -451,13 +459,55 @@ def read_file(path: str | Path) -> dict:
         ) from None
 
 
-def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
-    """Default config, merged with the user file at `path` and then with `overrides`."""
-    user = read_file(path) if path is not None else {}
+ConfigPaths = str | Path | Sequence[str | Path] | None  # one --config, several, or none
+
+
+def config_paths(paths: ConfigPaths) -> list[Path]:
+    """`--config` as given: one path, several (repeated --config, in order), or none."""
+    if paths is None:
+        return []
+    if isinstance(paths, str | Path):
+        return [Path(paths)]
+    return [Path(p) for p in paths]
+
+
+def config_args(paths: ConfigPaths) -> list[str]:
+    """The `--config` arguments that give a child process the same files, in the same order."""
+    return [a for p in config_paths(paths) for a in ("--config", str(p))]
+
+
+def add_config_option(parser: Any, help_text: str = "rig TOML merged over the default") -> None:
+    """`--config FILE`, repeatable: the files merge in order, a later file's key winning."""
+    parser.add_argument("--config", type=Path, action="append", metavar="FILE",
+                        help=f"{help_text}; repeat it to merge several (a later file's keys win)")  # fmt: skip
+
+
+def merge_files(paths: ConfigPaths) -> tuple[dict, dict[str, str]]:
+    """The user files' keys merged in order (a later file's key wins, key by key, never a whole
+    section), and the file each key came from ("section.key" -> path)."""
+    merged: dict[str, Any] = {}
+    origin: dict[str, str] = {}
+    for p in config_paths(paths):
+        for section, values in read_file(p).items():
+            if isinstance(values, dict) and isinstance(merged.get(section), dict):
+                merged[section].update(copy.deepcopy(values))
+            else:
+                merged[section] = copy.deepcopy(values)
+            keys = values.keys() if isinstance(values, dict) else ()
+            origin.update({f"{section}.{k}": str(p) for k in keys} or {section: str(p)})
+    return merged, origin
+
+
+def load(path: ConfigPaths = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Default config, merged with the user files at `path` (one or several, in order) and then
+    with `overrides`. An error names the file that set the key it is about."""
+    files = config_paths(path)
+    user, origin = merge_files(files)
     try:
         cfg = from_dict(user)
     except ConfigError as e:
-        e.source = str(path) if path is not None else None
+        e.source = ", ".join(str(f) for f in files) or None
+        e.origins = origin if len(files) > 1 else {}
         raise
     if overrides:
         cfg = from_dict(overrides, base=cfg.to_dict())

@@ -32,7 +32,7 @@ from rich.console import Console
 import rig
 from rig import bus, safety
 from rig.children import EstimatorChild, MockChild
-from rig.config import Config, ConfigError, load
+from rig.config import Config, ConfigError, ConfigPaths, load
 from rig.console import Decide, named_operator, never_clear, summary_table
 from rig.devices import DeviceLost, RigDevices, SessionError
 from rig.fanout import StreamFanout
@@ -51,7 +51,7 @@ __all__ = [
 
 @dataclass
 class SessionOptions:
-    config_path: Path | None = None
+    config_path: ConfigPaths = None  # one --config, several (merged in order), or none
     mock: bool = False
     experiments: int = 1
     trajectory: str = "sine"

@@ -50,13 +50,15 @@ from rig.children import core_layout
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     parser.add_argument("--estimate", type=Path, metavar="CKPT", help="the estimator's checkpoint")
     parser.add_argument("--model", default="resnet4d", help="random-init model without --estimate")
     parser.add_argument("--duration", type=float, default=15.0, help="seconds per experiment")
     parser.add_argument("--serve-duration", type=float, default=15.0, help="rig serve alone (s)")
     parser.add_argument("--sessions", type=int, default=0, help="soak: N sessions with estimator")
     parser.add_argument("--soak-duration", type=float, default=30.0, help="seconds per soak one")
-    parser.add_argument("--config", type=Path, help="rig TOML merged over the default")
+    add_config_option(parser)
     parser.add_argument("--seed", type=int, default=5, help="experiment parameter draws")
     parser.add_argument(
         "--out",
@@ -106,15 +108,15 @@ def random_checkpoint(model: str, path: Path) -> Path:
 BENCH_DEPTH_MAX_MM = 2.0  # the default plans' 3 mm reach the 1.5 N force limit on the mock
 
 
-def session_config(path: Path, user: Path | None, estimate_port: int) -> Path:
+def session_config(path: Path, user: list[Path] | Path | None, estimate_port: int) -> Path:
     """The user's config (if any) with the bus on loopback: the session's on an ephemeral port,
     the estimates on `estimate_port` (the benchmark listens there too); plans to
     BENCH_DEPTH_MAX_MM unless it sets its own depth."""
-    import tomllib
-
     import tomli_w
 
-    cfg = tomllib.loads(user.read_text()) if user else {}
+    from rig.config import merge_files
+
+    cfg = merge_files(user)[0]
     cfg.setdefault("session", {}).setdefault("depth_max_mm", BENCH_DEPTH_MAX_MM)
     cfg.setdefault("bus", {}).update(
         endpoint="tcp://127.0.0.1:0", estimate_endpoint=f"tcp://127.0.0.1:{estimate_port}"
@@ -293,7 +295,7 @@ def peak_and_flops(estimate: Path) -> dict:
 # ---------------------------------------------------------------- the report
 
 
-def context(out: Path, config: Path | None = None, seed: int = 5) -> dict:
+def context(out: Path, config: list[Path] | Path | None = None, seed: int = 5) -> dict:
     """What every run of one benchmark shares: its folder, config (the user's with the bus on
     loopback), estimate endpoint, environment (thread names), stale limits and OCT rate."""
     from rig.config import load

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import tomllib
 from pathlib import Path
 
 import tomli_w
@@ -24,8 +23,10 @@ SECTION = {"tool": "tool", "surface": "session", "latency": "oct"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     parser.add_argument("action", choices=ACTIONS, help="what to calibrate")
-    parser.add_argument("--config", type=Path, help="rig TOML merged over the default")
+    add_config_option(parser)
     parser.add_argument("--mock", action="store_true", help="against the mock rig (a child)")
     parser.add_argument("--truth", type=Path, help="with --mock: the mock rig's truth file")
     parser.add_argument("--seed", type=int, help="with --mock: the world's seed ([mock] seed)")
@@ -35,15 +36,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def _mock_config(path: Path | None, seed: int | None, tmp: Path) -> Path | None:
-    """The config the mock child reads: the user's, with [mock] seed replaced when given."""
+def _mock_config(paths: list[Path] | None, seed: int | None, tmp: Path) -> list[Path] | None:
+    """The config the mock child reads: the user's files, with [mock] seed replaced when given."""
+    from rig.config import merge_files
+
     if seed is None:
-        return path
-    data = tomllib.loads(path.read_text(encoding="utf-8")) if path is not None else {}
+        return paths
+    data = merge_files(paths)[0]
     data.setdefault("mock", {})["seed"] = int(seed)
     out = tmp / "mock.toml"
     out.write_text(tomli_w.dumps(data), encoding="utf-8")
-    return out
+    return [out]
 
 
 def plan_text(action: str, cfg) -> str:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--schema", action="store_true", help="print the JSON Schema of rig.toml")
     what.add_argument(
@@ -33,10 +35,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="write the documented default file (default: the package's rig/default.toml)",
     )
-    parser.add_argument("--config", type=Path, help="a user rig.toml (with --show)")
+    add_config_option(parser, "a user rig.toml (with --show: each value's file is named)")
     parser.add_argument(
         "--force", action="store_true", help="with --write-default PATH: replace an existing file"
     )
+
+
+def provenance(paths, cfg) -> str:
+    """TOML comments naming the file each user-set value came from (several --config files
+    merge key by key, a later file winning): which file set a safety limit is never a guess."""
+    import json
+
+    from rig.config import merge_files
+
+    origin = merge_files(paths)[1]
+    if not origin:
+        return ""
+    lines = ["# set by the --config files (merged in order, a later file's key wins); every other "
+             "value is the default"]  # fmt: skip
+    for key, src in origin.items():
+        section, _, name = key.partition(".")
+        value = cfg[section][name] if name else "(section)"
+        lines.append(f"#   {key} = {json.dumps(value, default=str)}  <- {src}")
+    return "\n".join(lines) + "\n\n"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     if args.show:
         from rig.config import load
 
-        sys.stdout.write(load(args.config).text)
+        cfg = load(args.config)
+        sys.stdout.write(provenance(args.config, cfg) + cfg.text)
         return 0
     if not args.write_default:
         path = default_path()

@@ -8,6 +8,8 @@ import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     parser.add_argument("--bus", help="the session's bus (default: [bus] endpoint)")
     parser.add_argument(
         "--estimates", help="the estimator's endpoint (default: [bus] estimate_endpoint)"
@@ -28,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="LINK",
         help="the session's control link (its `control:` line): the page's STOP button stops it",
     )
-    parser.add_argument("--config", help="rig TOML file merged over the default")
+    add_config_option(parser)
 
 
 def control_fragment(link: str) -> str:

@@ -15,7 +15,9 @@ import threading
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="rig TOML file merged over the default")
+    from rig.config import add_config_option
+
+    add_config_option(parser)
     parser.add_argument("--bus", help="the session's bus (default: [bus] endpoint)")
     parser.add_argument(
         "--estimates", help="the estimator's endpoint (default: [bus] estimate_endpoint)"

@@ -18,8 +18,10 @@ from mocks.rig import DEFAULT_PORTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     p = parser
-    p.add_argument("--config", type=Path, help="rig TOML ([mock], [tool], [ftsensor], [oct])")
+    add_config_option(p, "rig TOML ([mock], [tool], [ftsensor], [oct])")
     p.add_argument("--host", help="address every server binds (default: [mock] host)")
     p.add_argument("--hexapod-port", type=int, default=DEFAULT_PORTS["hexapod"], metavar="P")
     p.add_argument("--no-serial", action="store_true", help="no RS-232 pseudo-terminal")

@@ -34,6 +34,8 @@ def _endpoint(*forms: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from rig.config import add_config_option
+
     parser.add_argument("--checkpoint", required=True, help="trained model checkpoint (.pt)")
     parser.add_argument(
         "--bus-in", type=_endpoint("tcp", "ipc", "inproc"),
@@ -44,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where estimates are published (default: [bus] estimate_endpoint)",
     )  # fmt: skip
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:0, ...")
-    parser.add_argument("--config", help="rig TOML file merged over the default")
+    add_config_option(parser)
     parser.add_argument("--status-interval", type=float, help="seconds between status lines")
     parser.add_argument(
         "--earlier-path",

@@ -58,7 +58,9 @@ class LslStartError(SessionError):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, help="rig TOML (merged over the default)")
+    from rig.config import add_config_option
+
+    add_config_option(parser)
     parser.add_argument(
         "--mock",
         action="store_true",
