@@ -27,12 +27,14 @@ import contextlib
 import datetime as _dt
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 from recorder import h5file
 from recorder.diskspace import read_sidecar
+from recorder.reader import describe_intact
 from recorder.writer import STREAMS, reserve_path, sidecar_path
 
 
@@ -100,39 +102,68 @@ def finalize(
 
 
 def recover(path: str | os.PathLike, *, force: bool = False) -> dict:
-    from recorder.reader import ExperimentFileError, describe_intact, open_experiment
-
+    """Decide first, then finish a working copy, check it, and only then put it in the file's
+    place, the original kept beside it (`<name>.orig`): a file it refuses is never changed."""
     path = Path(path)
+    plan = _plan(path, force)
+    if plan.get("changed") is False:
+        return plan
+    work, kept = _working_copy(path, plan["side"] is not None)
+    try:
+        done = finalize(work, plan["status"], plan["rows"], plan["counters"],
+                        {"recovered": json.dumps(plan["record"])}, plan["event"])  # fmt: skip
+        if work != path:
+            _check_recovered(work, plan["status"])
+            _swap_in(work, path, kept)
+    except Exception as e:
+        if work != path:
+            with contextlib.suppress(OSError):
+                work.unlink()
+        problem = e.problem if isinstance(e, RecoverError) else f"{type(e).__name__}: {e}"
+        left = ("the file is unchanged" if work != path else "it was being finished in place "
+                "(no room for a copy beside it), and may be partly changed")  # fmt: skip
+        raise RecoverError(
+            path, f"cannot be recovered ({str(problem).splitlines()[0][:300]}); {left}"
+        ) from None
+    for p in (reserve_path(path), sidecar_path(path)):  # the writer's, beside the original
+        with contextlib.suppress(OSError):
+            p.unlink()
+    last, flagged = plan["record"]["last_intact"], plan["record"]["flag_was_set"]
+    done.update(changed=True, last_intact=last, original=str(kept) if kept else None, message=(
+        f"recovered: {'open-for-write flag cleared, ' if flagged else ''}status "
+        f"{plan['status']!r}; kept {describe_intact(last)}"
+        + (f"; cut {', '.join(f'/{n} {a}->{b}' for n, (a, b) in done['cut'].items())} rows to "
+           "whole samples" if done["cut"] else "")
+        + (f"; the file as it was is kept as {kept.name}" if kept else "")
+    ))  # fmt: skip
+    return done
+
+
+def _plan(path: Path, force: bool) -> dict:
+    """What recovery will do (status, rows, counters), or a RecoverError, before any write."""
+    from recorder.reader import ExperimentFileError, open_experiment
+
     try:
         exp = open_experiment(path)
     except ExperimentFileError as e:
         if e.kind == "truncated":
-            raise RecoverError(
-                path,
-                f"{e.problem}. rig recover finishes a file whose writer died, not one cut short "
-                "(copy the whole file again, or read its intact part with "
-                "recorder.open_experiment(path, allow_truncated=True))",
-            ) from None
+            raise RecoverError(path, f"{e.problem}. {CUT_SHORT}") from None
         raise RecoverError(path, f"{e.problem}: not recovered (rig recover repairs experiment "
                                  "files only)") from None  # fmt: skip
     with exp:
         if exp.mode == "live" and not (force and not exp.writer_pids):
-            from recorder.reader import LIVE_MTIME_S
-
-            if exp.writer_pids:
-                who = ", ".join(f"{pid} ({_cmdline(pid)})" for pid in exp.writer_pids)
-                raise RecoverError(path, f"still being written by process {who}: not recovered")
-            raise RecoverError(
-                path,
-                f"flagged open for writing and changed in the last {LIVE_MTIME_S:g} s, and this machine "
-                "cannot tell which process writes it (no /proc): not recovered; --force if its "
-                "writer is gone",
-            )
+            _refuse_live(path, exp)
         side = read_sidecar(path)
-        flagged = bool(exp.superblock and exp.superblock.open_for_write)
+        sb = exp.superblock
+        flagged = bool(sb and sb.open_for_write)
         if not flagged and exp.status != "recording" and side is None:
             return {"changed": False, "status": exp.status,
                     "message": f"nothing to recover: closed with status {exp.status!r}"}  # fmt: skip
+        if sb is not None and sb.truncated and side is None:
+            # a killed writer leaves its file whole (its end address is its size); only a
+            # writer that recorded a failed write (the sidecar) leaves space allocated, unwritten
+            raise RecoverError(path, f"truncated at byte {sb.file_size} of {sb.end}, and no "
+                                     f"write error of its writer is on record. {CUT_SHORT}")  # fmt: skip
         last = exp.last_intact()
         lengths = dict(exp._len)
         before = exp.status
@@ -158,14 +189,72 @@ def recover(path: str | os.PathLike, *, force: bool = False) -> dict:
         "last_intact": last,
     }
     event = side.get("event") if side is not None else None
-    done = finalize(path, status, rows, counters, {"recovered": json.dumps(record)}, event)
-    done.update(changed=True, last_intact=last, message=(
-        f"recovered: {'open-for-write flag cleared, ' if flagged else ''}status {status!r}; "
-        f"kept {describe_intact(last)}"
-        + (f"; cut {', '.join(f'/{n} {a}->{b}' for n, (a, b) in done['cut'].items())} rows to "
-           "whole samples" if done["cut"] else "")
-    ))  # fmt: skip
-    return done
+    return {"status": status, "rows": rows, "counters": counters, "record": record,
+            "event": event, "side": side}  # fmt: skip
+
+
+CUT_SHORT = (
+    "rig recover finishes a file whose writer died, not one cut short (copy the whole file "
+    "again, or read its intact part with recorder.open_experiment(path, allow_truncated=True))"
+)
+COPY_MARGIN_BYTES = 1 << 20
+
+
+def _refuse_live(path: Path, exp: Any) -> None:
+    from recorder.reader import LIVE_MTIME_S
+
+    if exp.writer_pids:
+        who = ", ".join(f"{pid} ({_cmdline(pid)})" for pid in exp.writer_pids)
+        raise RecoverError(path, f"still being written by process {who}: not recovered")
+    raise RecoverError(
+        path,
+        f"flagged open for writing and changed in the last {LIVE_MTIME_S:g} s, and this machine "
+        "cannot tell which process writes it (no /proc): not recovered; --force if its "
+        "writer is gone",
+    )
+
+
+def _working_copy(path: Path, has_sidecar: bool) -> tuple[Path, Path | None]:
+    """(the file to finish, where the original will be kept). A copy beside the file when its
+    folder has room; without room, the file itself only when its writer left the sidecar of a
+    failed write (a full disk: the writer's own finishing step, which needs no copy)."""
+    from recorder.diskspace import free_bytes
+
+    sb = h5file.read_superblock(path)
+    need = max(sb.end, sb.file_size) + COPY_MARGIN_BYTES
+    free = free_bytes(path.parent)
+    if free < need:
+        if has_sidecar:
+            return path, None
+        raise RecoverError(
+            path,
+            f"no room for a working copy: {free} bytes free in {path.parent}, {need} needed "
+            "(rig recover never changes the file itself before it knows the result is good); "
+            "free some space, or copy the file to a disk with room and recover it there",
+        )
+    work = path.with_name(path.name + ".recovering")
+    shutil.copyfile(path, work)
+    return work, path.with_name(path.name + ".orig")
+
+
+def _check_recovered(work: Path, status: str) -> None:
+    """The finished copy opens as a closed experiment file with that status, every row found."""
+    from recorder.reader import open_experiment
+
+    with open_experiment(work) as e:
+        if e.mode != "closed" or e.status != status:
+            raise RecoverError(work, f"the finished copy reads {e.mode!r}, status {e.status!r}")
+        e.verify()
+
+
+def _swap_in(work: Path, path: Path, kept: Path) -> None:
+    """The original to `kept`, the finished copy to its name (each an atomic rename)."""
+    os.replace(path, kept)
+    try:
+        os.replace(work, path)
+    except OSError:
+        os.replace(kept, path)
+        raise
 
 
 def _cmdline(pid: int) -> str:

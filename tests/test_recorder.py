@@ -416,6 +416,7 @@ def test_kill_9_leaves_a_file_plain_h5py_refuses_until_rig_recover_clears_it(pat
     assert "left open for writing by a writer that is gone" in shown.stdout
     assert f"rig recover {path}" in shown.stdout
 
+    before = hashlib.sha256(path.read_bytes()).hexdigest()
     done = _rig("recover", str(path))
     status = f"interrupted: last intact volume {n - 1} at t={t_last:.3f} s"
     assert done.returncode == 0, done.stderr
@@ -434,6 +435,11 @@ def test_kill_9_leaves_a_file_plain_h5py_refuses_until_rig_recover_clears_it(pat
     due = [i for i, t in puts if t <= t_kill - 1_000_000_000]
     assert len(due) >= 60 and set(due) <= set(frames)  # nothing flushed before the kill was lost
     assert not reserve_path(path).exists()
+    # it worked on a copy: the file as the kill left it is kept beside, byte for byte
+    orig = path.with_name(path.name + ".orig")
+    assert f"the file as it was is kept as {orig.name}" in done.stdout
+    assert hashlib.sha256(orig.read_bytes()).hexdigest() == before
+    assert not path.with_name(path.name + ".recovering").exists()
     with open_experiment(path) as e:
         assert (e.mode, e.status, e.n_volumes) == ("closed", status, n)
     again = _rig("recover", str(path))
@@ -441,6 +447,64 @@ def test_kill_9_leaves_a_file_plain_h5py_refuses_until_rig_recover_clears_it(pat
         again.returncode == 0
         and f"nothing to recover: closed with status {status!r}" in again.stdout
     )
+
+
+def _killed(path, writer_process, frames: int = 60) -> str:
+    """A file as kill -9 leaves it (flagged open for writing); its sha256."""
+    _read_puts(writer_process, frames)
+    os.kill(writer_process.pid, signal.SIGKILL)
+    writer_process.wait(10)
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _unchanged(path, sha: str) -> None:
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == sha
+    for suffix in (".recovering", ".orig"):
+        assert not path.with_name(path.name + suffix).exists(), suffix
+
+
+def test_recover_refuses_a_killed_file_that_was_then_cut_short_and_changes_nothing(
+    path, writer_process
+):
+    _killed(path, writer_process)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # `head -c` of a killed file: it was grown 3.6x
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    done = _rig("recover", str(path))
+    assert done.returncode == 3, done.stdout + done.stderr
+    assert done.stderr.startswith(f"rig recover: {path}: truncated at byte {len(data) // 2} of ")
+    assert "no write error of its writer is on record" in done.stderr
+    assert "Traceback" not in done.stderr
+    _unchanged(path, sha)
+
+
+def test_a_recovery_that_fails_on_its_working_copy_leaves_the_file_unchanged(
+    path, writer_process, monkeypatch
+):
+    import recorder.recover as rec
+
+    sha = _killed(path, writer_process)
+
+    def broken(*a, **k):
+        raise RuntimeError("Unable to synchronously change a dataset's dimensions (checksum)")
+
+    monkeypatch.setattr(rec, "finalize", broken)
+    with pytest.raises(rec.RecoverError, match="checksum.*the file is unchanged"):
+        rec.recover(path)
+    _unchanged(path, sha)
+
+
+def test_recover_without_room_for_a_working_copy_refuses_and_changes_nothing(
+    path, writer_process, monkeypatch
+):
+    import recorder.diskspace
+    import recorder.recover as rec
+
+    sha = _killed(path, writer_process)
+    monkeypatch.setattr(recorder.diskspace, "free_bytes", lambda folder: 4096)
+    with pytest.raises(rec.RecoverError, match="no room for a working copy: 4096 bytes free"):
+        rec.recover(path)
+    _unchanged(path, sha)
 
 
 def test_recover_refuses_a_file_a_live_process_is_writing(path, writer_process):

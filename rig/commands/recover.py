@@ -3,9 +3,11 @@
 Such a file is still flagged open for writing in its HDF5 superblock, so plain h5py, HDFView or
 MATLAB refuse it ("file is already open for write"), and its status says `recording`. This
 clears the flag as `h5clear -s` does, cuts each stream to its whole samples, and writes the
-status `interrupted: last intact volume k at t=... s` (recorder.recover). It refuses, changing
-nothing, a file that is not an experiment file, one cut short (truncated), and one a live process
-on this machine is still writing. Exit status 0 when recovered (or nothing to do), 3 refused.
+status `interrupted: last intact volume k at t=... s` (recorder.recover). It works on a copy
+beside the file and puts it in place only once the copy reads back whole, keeping the file as it
+was as `FILE.orig`. It refuses, changing nothing, a file that is not an experiment file, one cut
+short (truncated), one a live process on this machine is still writing, and one whose folder
+has no room for the copy. Exit status 0 when recovered (or nothing to do), 3 refused.
 """
 
 from __future__ import annotations
