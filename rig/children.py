@@ -240,7 +240,7 @@ class EstimatorChild(Child):
     endpoint (`bus_out`; port 0 binds an ephemeral one, named in its ready line).
 
     Its own process, so the estimator's compute never takes the GIL from the receive threads
-    that carry the measured-force stop. SIGINT stops it (it prints its final stats, exit 0).
+    that carry the measured-force stop. SIGINT stops it (it prints its final stats, exit 130).
     """
 
     def __init__(

@@ -363,6 +363,7 @@ def from_dict(user: Mapping[str, Any], base: dict | None = None) -> Config:
 # A rig.toml is a few kB (the documented default with every key is ~23 kB); anything past this
 # is not a configuration, and reading it whole (a huge file, /dev/zero) would only exhaust memory.
 MAX_CONFIG_BYTES = 1 << 20
+BAD_PATH_EXIT = 3  # rig.cli: a missing, unreadable or folder path (its content errors are 2)
 
 _NOT_REGULAR = (
     (stat.S_ISFIFO, "a FIFO (named pipe)"),
@@ -401,7 +402,10 @@ def _read_bounded(p: Path, refuse) -> bytes:
     then checked again on the open descriptor; the size is bounded while reading too, since a
     file can grow after its stat (or, like /proc files, report 0 bytes).
     """
-    why = _not_regular(os.stat(p).st_mode)
+    mode = os.stat(p).st_mode
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(p)  # a bad path (exit 3), like a missing file
+    why = _not_regular(mode)
     if why is not None:
         raise refuse(why)
     fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
@@ -429,16 +433,21 @@ def read_file(path: str | Path) -> dict:
     def refuse(rule: str) -> ConfigError:
         return ConfigError("--config", str(p), rule)
 
+    def bad_path(rule: str) -> ConfigError:
+        e = refuse(rule)
+        e.exit_code = BAD_PATH_EXIT  # a path that names no readable file: rig.cli's 3
+        return e
+
     try:
         data = _read_bounded(p, refuse)
     except FileNotFoundError:
-        raise refuse("file does not exist") from None
+        raise bad_path("file does not exist") from None
     except IsADirectoryError:
-        raise refuse("is a directory, not a TOML file") from None
+        raise bad_path("is a directory, not a TOML file") from None
     except PermissionError:
-        raise refuse("cannot be read (permission denied)") from None
+        raise bad_path("cannot be read (permission denied)") from None
     except OSError as e:
-        raise refuse(f"cannot be read ({e.strerror or e})") from None
+        raise bad_path(f"cannot be read ({e.strerror or e})") from None
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:

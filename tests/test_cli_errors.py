@@ -172,12 +172,12 @@ def test_evaluate_refuses_a_missing_checkpoint(files, tmp_path):
 @pytest.mark.parametrize("command", ["display", "session", "mock"])
 def test_a_config_that_is_a_folder_is_refused_by_every_command(files, tmp_path, command):
     r = rig(command, "--config", files["folder"], cwd=tmp_path)
-    one_line_error(r, CONFIG, command, files["folder"], "directory")
+    one_line_error(r, BAD_FILE, command, files["folder"], "directory")
 
 
 def test_a_missing_config_file_is_refused(files, tmp_path):
     missing = tmp_path / "rig.toml"
-    one_line_error(rig("display", "--config", missing, cwd=tmp_path), CONFIG, "display", missing)
+    one_line_error(rig("display", "--config", missing, cwd=tmp_path), BAD_FILE, "display", missing)
 
 
 def test_a_config_that_is_not_utf8_names_the_file_and_the_line(files, tmp_path):
@@ -252,6 +252,30 @@ def test_ctrl_c_ends_a_command_with_130_and_no_traceback(tmp_path):
             p.wait()
     assert p.returncode == INTERRUPTED, err
     assert "Traceback" not in err and "rig display: interrupted" in err
+
+
+def test_ctrl_c_ends_rig_serve_with_130_its_stats_and_no_traceback(tmp_path):
+    from rig.bench.session import free_port, random_checkpoint
+
+    ckpt = random_checkpoint("resnet2d-s", tmp_path / "r.pt")
+    bus_in, bus_out = (f"tcp://127.0.0.1:{free_port()}" for _ in range(2))
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(ckpt), "--bus-in", bus_in,
+         "--bus-out", bus_out],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        ready = p.stdout.readline()
+        assert ready.startswith('{"ready": "serve"'), ready
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == INTERRUPTED, err  # it was 0
+    assert "Traceback" not in err and "rig serve: {'model': 'resnet2d-s'" in err
+    assert err.rstrip().endswith("rig serve: interrupted")
 
 
 # --- the protocol itself (in process) ---------------------------------------------------------

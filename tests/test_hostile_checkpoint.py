@@ -463,7 +463,7 @@ def test_rig_evaluate_and_export_refuse_the_bomb_with_one_line_and_exit_3(
 def test_members_each_under_the_limit_are_refused_when_their_declared_total_is_over_it(
     tmp_path, monkeypatch
 ):
-    monkeypatch.setattr(checkpoint, "MAX_ARCHIVE_BYTES", 3 << 20)
+    monkeypatch.setattr("inference.archive.MAX_ARCHIVE_BYTES", 3 << 20)  # where it is read
     path = tmp_path / "many.pt"
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         for i in range(4):  # 1 MiB each, 4 MiB in all

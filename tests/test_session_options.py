@@ -72,3 +72,22 @@ def test_a_resumed_session_draws_what_the_longer_session_would_have_drawn():
 def test_a_truth_file_where_nothing_can_be_written_is_a_bad_path(capsys):
     assert cli.main(["session", "--mock", "--truth", "/proc/x.h5"]) == 3
     assert "/proc" in capsys.readouterr().err
+
+
+def test_an_estimate_checkpoint_that_is_no_checkpoint_is_refused_before_anything_starts(
+    tmp_path, capsys
+):
+    import zipfile
+
+    png = tmp_path / "some.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
+    other_zip = tmp_path / "notes.pt"
+    with zipfile.ZipFile(other_zip, "w") as z:
+        z.writestr("notes.txt", "not a model")
+    for path, problem in ((png, "not a readable zip archive"), (other_zip, "without data.pkl")):
+        args = ["session", "--mock", "--estimate", str(path), "--out", str(tmp_path / "runs")]
+        assert cli.main(args) == 3  # it aborted the session with exit 1 before
+        err = capsys.readouterr().err
+        assert err.startswith(f"rig session: checkpoint {path}: ") and problem in err, err
+        assert err.count("\n") == 1
+    assert not (tmp_path / "runs").exists()

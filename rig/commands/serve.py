@@ -8,6 +8,7 @@ final stats go to stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -119,13 +120,18 @@ def run(args: argparse.Namespace) -> int:
     ready = {"ready": "serve", "model": estimator.model_name, "history": estimator.history,
              "horizon": estimator.horizon, "device": args.device, "bus_in": bus_in,
              "estimate_endpoint": service.pub.endpoint}  # fmt: skip
-    print(json.dumps(ready), flush=True)
-    try:
+    interrupted = False
+    try:  # from the ready line on, a Ctrl-C ends here: the stats are printed, exit 130
+        print(json.dumps(ready), flush=True)
         service.run()
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt:  # Ctrl-C, or the session's SIGINT when it ends
+        interrupted = True
     finally:
         stats = service.stats()
-        service.close()
+        with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C while it closes
+            service.close()
         print(f"rig serve: {stats}", file=sys.stderr)
+    if interrupted:
+        print("rig serve: interrupted", file=sys.stderr)
+        return 130
     return 0
