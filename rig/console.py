@@ -56,6 +56,32 @@ class Progress:
         self._p.stop()
 
 
+class PlainProgress:
+    """Off a terminal (a file, a CI log): a whole line every EVERY_S and one at the end, where
+    a progress bar would be redrawn in place and cut to the log's width."""
+
+    EVERY_S = 2.0
+
+    def __init__(self, console: Console, plan: ExperimentPlan, limit_n: float):
+        self._console, self._index, self._limit = console, plan.index, limit_n
+        self._next = 0.0
+        self._last = ""
+
+    def __call__(self, elapsed_s: float, total_s: float, live: dict) -> None:
+        self._last = (
+            f"exp {self._index:03d} {min(elapsed_s, total_s):5.1f}/{total_s:g} s  "
+            f"{live['volumes_per_s']:5.1f} vol/s  {live['wrench_per_s']:5.0f} wrench/s  "
+            f"F {live['force_n']:.3f} N (peak {live['peak_n']:.3f} / limit {self._limit:g})"
+        )
+        if elapsed_s >= self._next:
+            self._next = elapsed_s + self.EVERY_S
+            self._console.print(self._last, markup=False)
+
+    def close(self) -> None:
+        if self._last:
+            self._console.print(self._last, markup=False)
+
+
 def summary_table(results: Sequence[ExperimentResult], limit_n: float | None = None) -> Table:
     t = Table(title="session summary")
     estimated = any(r.estimates for r in results)

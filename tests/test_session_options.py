@@ -91,3 +91,27 @@ def test_an_estimate_checkpoint_that_is_no_checkpoint_is_refused_before_anything
         assert err.startswith(f"rig session: checkpoint {path}: ") and problem in err, err
         assert err.count("\n") == 1
     assert not (tmp_path / "runs").exists()
+
+
+def test_piped_to_a_log_the_session_prints_whole_lines_and_whole_statuses(tmp_path):
+    """Off a terminal the progress bar was redrawn in place and the summary cut to 80 columns
+    (`exp 000 ━━━ 0:0…`, status `comple…`): a CI log gets whole lines instead."""
+    import subprocess
+    import sys
+
+    import tomli_w
+
+    from tests._session_helpers import FAST, LIGHT_OCT, NO_LIMIT, PATIENT, merged
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(tomli_w.dumps(merged(FAST, NO_LIMIT, PATIENT, LIGHT_OCT)))
+    cmd = [sys.executable, "-m", "rig.cli", "session", "--mock", "--config", str(cfg),
+           "--experiments", "1", "--duration", "3", "--out", str(tmp_path / "runs"),
+           "--session-id", "s", "--seed", "5"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)  # stdout: a pipe
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert "…" not in r.stdout and "\r" not in r.stdout
+    progress = [line for line in lines if line.startswith("exp 000 ")]
+    assert progress and all("vol/s" in line and "limit 8" in line for line in progress)
+    assert any("exp-000.h5" in line and "complete" in line for line in lines), r.stdout[-2000:]

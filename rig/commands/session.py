@@ -36,6 +36,7 @@ from rig.commands.checks import (
 )
 from rig.config import ConfigError
 from rig.console import (
+    PlainProgress,
     Progress,
     named_operator,
     report_failures,
@@ -358,10 +359,15 @@ class _LslBeside:
             self.failures.append(f"lsl: rig lsl exit status {rc} after SIGTERM")
 
 
+PLAIN_WIDTH = 200  # columns of the summary off a terminal: whole cells, whole lines
+
+
 def run_session(opts: SessionOptions) -> int:
     """`rig session`: children, bus, display, the Session, the summary; the exit status
     (128 + the signal's number for a session ended by SIGINT, SIGTERM, SIGHUP or SIGQUIT)."""
-    console = Console(stderr=False, highlight=False, soft_wrap=True)
+    # off a terminal (a file, a CI log) rich assumes 80 columns and cuts the summary's cells
+    console = Console(stderr=False, highlight=False, soft_wrap=True,
+                      width=None if sys.stdout.isatty() else PLAIN_WIDTH)  # fmt: skip
     with SignalStop(say=lambda text: console.print(text, markup=False)) as guard:
         return _run_session(opts, console, guard)
 
@@ -433,7 +439,13 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
         limit = cfg["safety"]["force_limit_n"]
 
         def progress(plan: ExperimentPlan) -> Progress | None:
-            return None if opts.quiet else Progress(console, plan, limit)
+            if opts.quiet:
+                return None
+            return (
+                Progress(console, plan, limit)
+                if console.is_terminal
+                else PlainProgress(console, plan, limit)
+            )
 
         try:
             results = session.run(progress)
