@@ -71,11 +71,14 @@ def representation_for(input_kind: str, pseudo: bool = False) -> str:
 
 
 def find_experiments(paths: Iterable[str | os.PathLike]) -> list[Path]:
-    """Experiment files: each path is a file or a folder of `*.h5` (cache sidecars excluded)."""
+    """Experiment files: each path is a file, a folder of `*.h5` (a session's folder), or a
+    folder of such folders (`rig session --out DIR` writes `DIR/<session-id>/exp-NNN.h5`);
+    cache sidecars excluded."""
     found: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
             found += sorted(q for q in p.glob("*.h5") if ".cache-" not in q.name)
+            found += sorted(q for q in p.glob("*/*.h5") if ".cache-" not in q.name)
         elif p.is_file():
             found.append(p)
         else:
@@ -211,13 +214,31 @@ def kfold(names: Sequence[str], k: int, fold: int) -> tuple[list[str], list[str]
     return [n for n in order if n not in test], test
 
 
+def qualified_name(path: Path) -> str:
+    """`<session-id>/exp-NNN`: unambiguous over sessions, which all number from exp-000."""
+    return f"{Path(path).parent.name}/{Path(path).stem}"
+
+
 def split(paths: Sequence[Path], val: Sequence[str]) -> tuple[list[Path], list[Path]]:
-    """(train, val) files, val given by experiment name (file stem) or file name."""
-    by_name = {experiment_name(p): p for p in paths}
-    missing = [v for v in val if Path(v).stem not in by_name]
-    if missing:
-        raise ValueError(f"validation experiments {missing} not among {sorted(by_name)}")
-    val_names = {Path(v).stem for v in val}
-    return [p for p in paths if experiment_name(p) not in val_names], [
-        by_name[v] for v in sorted(val_names)
-    ]
+    """(train, val) files; each val names one experiment: its stem (`exp-002`), its session
+    and stem (`S01/exp-002`, needed when several sessions have an exp-002), or its file. A name
+    that matches none, or more than one, is a ValueError naming the candidates."""
+    chosen: list[Path] = []
+    for v in val:
+        key = str(v).removesuffix(".h5")
+        hits = [p for p in paths
+                if key in (p.stem, qualified_name(p)) or Path(v).resolve() == p.resolve()]  # fmt: skip
+        if not hits:
+            names = sorted({qualified_name(p) for p in paths})
+            shown = ", ".join(names[:12]) + (
+                f", ... ({len(names)} in all)" if len(names) > 12 else ""
+            )
+            raise ValueError(f"--val {v}: no such experiment among {shown}")
+        if len(hits) > 1:
+            raise ValueError(
+                f"--val {v}: {len(hits)} experiments have that name "
+                f"({', '.join(qualified_name(p) for p in hits[:6])}); name one as SESSION/{key}"
+            )
+        chosen.append(hits[0])
+    held = set(chosen)
+    return [p for p in paths if p not in held], sorted(held, key=experiment_name)

@@ -74,6 +74,20 @@ def held_out_fold(data: list[str], folds: int | None, fold: int | None) -> tuple
         raise UsageError(f"--folds {folds} --fold {fold}: {e}") from None
 
 
+def check_val(data: list[str], val: list[str]) -> None:
+    """Every --val names exactly one experiment of --data (UsageError naming it otherwise),
+    checked before anything trains."""
+    from pathlib import Path
+
+    from inference.data import split
+    from rig.cli import UsageError
+
+    try:
+        split([Path(p) for p in data], val)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
 def logdir_of(args: argparse.Namespace) -> tuple[str | None, bool]:
     """(logdir, optional): where the TensorBoard files go, and whether a missing tensorboard
     package only warns (the default folder) rather than refuses (an explicit --logdir)."""
@@ -94,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
 
     logdir, optional = logdir_of(args)
     data, test = held_out_fold(args.data, args.folds, args.fold)
+    check_val(data, args.val)
     if test:
         print(f"fold {args.fold} of {args.folds}: {len(test)} experiments held out for testing:")
         for path in test:
