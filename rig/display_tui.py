@@ -31,6 +31,21 @@ def sparkline(points, t0: float, t1: float, width: int, top: float) -> str:
     return "".join(out)
 
 
+LIVE_S = 2.0  # a session streams wrench at 500 Hz and volumes at 60 Hz: 2 s of nothing is none
+
+
+def session_silence(snap: Mapping[str, Any]) -> str | None:
+    """What to say instead of "running" when no session feeds the display: none has been seen,
+    or its data stopped LIVE_S or more ago (the session ended, or it is gone)."""
+    ages = [a for k, a in snap["health"]["age_s"].items() if k in ("wrench", "volume", "estimate")]
+    if not ages:
+        return "no session: nothing received yet"
+    newest = min(ages)
+    if newest >= LIVE_S:
+        return f"no session: its last data is {newest:.1f} s old"
+    return None
+
+
 def render_tui(snap: Mapping[str, Any], width: int = 100):
     """A rich renderable of a snapshot: latch banner, force table with sparklines, health."""
     from rich.console import Group
@@ -39,7 +54,10 @@ def render_tui(snap: Mapping[str, Any], width: int = 100):
     from rich.text import Text
 
     latch = snap["latch"]
-    if latch["stopped"]:
+    quiet = session_silence(snap)
+    if quiet is not None and not latch["stopped"]:
+        banner = Panel(Text(quiet, style="bold yellow", justify="center"), style="yellow")
+    elif latch["stopped"]:
         banner = Panel(
             Text(f"STOPPED: {latch['cause']}", style="bold white on red", justify="center"),
             style="bold red",
