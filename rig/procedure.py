@@ -82,13 +82,28 @@ def _devices_summary(devices: dict) -> str:
     return "all in the counters attribute, 'devices'; non-zero: " + "; ".join(parts)
 
 
+def experiment_bytes(cfg: Config, duration_s: float, has_sensor: bool) -> int:
+    """About what one experiment's file takes (recorder.diskspace.expected_bytes)."""
+    return expected_bytes(
+        duration_s, tuple(cfg["oct"]["shape"]), cfg["oct"]["rate_hz"],
+        cfg["ftsensor"]["rate_hz"] if has_sensor else 0.0, cfg["hexapod"]["pose_rate_hz"],
+    )  # fmt: skip
+
+
+def disk_plan(cfg: Config, plans: list[ExperimentPlan], has_sensor: bool) -> str:
+    """What the session will write, said before it starts: the total and the data rate."""
+    rate = (experiment_bytes(cfg, 100.0, has_sensor) - experiment_bytes(cfg, 0.0, has_sensor)) / 100
+    total = sum(rate * (p.duration_s + 2.0) for p in plans)  # (2 s: the stop and the drain)
+    compression = cfg["recorder"]["compression"]
+    return (f"disk: about {total / 1e6:,.0f} MB for {len(plans)} experiment(s), "
+            f"{rate / 1e6:.1f} MB/s while recording ([recorder] compression = "
+            f"{compression!r})")  # fmt: skip
+
+
 def check_space(cfg: Config, out_dir: Path, plan: ExperimentPlan, has_sensor: bool) -> None:
     """SessionError (naming the folder, free and needed bytes) when the experiment's file would
     not fit in out_dir."""
-    need = expected_bytes(
-        plan.duration_s, tuple(cfg["oct"]["shape"]), cfg["oct"]["rate_hz"],
-        cfg["ftsensor"]["rate_hz"] if has_sensor else 0.0, cfg["hexapod"]["pose_rate_hz"],
-    )  # fmt: skip
+    need = experiment_bytes(cfg, plan.duration_s, has_sensor)
     try:
         check_free_space(out_dir, need, f"experiment {plan.index} ({plan.duration_s:g} s)")
     except OSError as e:

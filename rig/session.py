@@ -38,7 +38,14 @@ from rig.devices import DeviceLost, RigDevices, SessionError
 from rig.fanout import StreamFanout
 from rig.geometry import ToolGeometry, rotation
 from rig.plan import ExperimentPlan, plan_experiments, to_max_depth
-from rig.procedure import ExperimentResult, Procedure, Tripped, check_space, describe
+from rig.procedure import (
+    ExperimentResult,
+    Procedure,
+    Tripped,
+    check_space,
+    describe,
+    disk_plan,
+)
 from rig.protection import SafetyPath
 from rig.signal_stop import SessionSignal, deferred
 
@@ -281,6 +288,7 @@ class Session:
     def run(self, progress_factory: Callable[[ExperimentPlan], Any] | None = None):
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if self.plans:  # the first experiment must fit before anything connects
+            self.say(disk_plan(self.cfg, self.plans, self.has_sensor))
             try:
                 check_space(self.cfg, self.out_dir, self.plans[0], self.has_sensor)
             except SessionError as e:
