@@ -96,6 +96,11 @@ def find_contact(
         contact = np.asarray(tuple(hx.position()), float)
     finally:
         proc._full_speed_unless_tripped()
+    proc.fanout.publish_event(
+        "contact",
+        f"tip force reached session.contact_threshold_n = {threshold} N at pose "
+        f"{np.round(contact, 4).tolist()}",
+    )
     return contact
 
 

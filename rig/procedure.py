@@ -206,6 +206,14 @@ class Procedure:
             self.calibration = {**self.calibration, **calibration}
         self._arm_guards()
 
+    def publish_session_markers(self) -> None:
+        """The `identity` (what each device said it is) and `limits` events: at connect, and at
+        each experiment's start for whoever subscribed since (a `rig lsl` of its own)."""
+        self.fanout.publish_event("identity", json.dumps(self.devices.identity(), default=str))
+        s = self.cfg["safety"]
+        limits = {k: s[k] for k in ("force_limit_n", "estimate_limit_n", "predict_limit_n")}
+        self.fanout.publish_event("limits", json.dumps(limits))
+
     # ------------------------------------------------------------------ motion helpers
     def check_latch(self, what: str) -> None:
         raise_pending()  # a signal held while a file closed ends the session here
@@ -407,6 +415,7 @@ class Procedure:
         result = ExperimentResult(plan.index, path, "recording", plan=plan)
         rec.put_event(time.monotonic_ns(), "start", f"experiment {plan.index}: {plan.kind}")
         self.fanout.publish_event("start", f"experiment {plan.index} -> {path}")
+        self.publish_session_markers()  # again: a bridge started after the session gets them
         if self.on_experiment_start is not None:
             self.on_experiment_start(plan)
         # VLS just above the trajectory's own peak speed: the controller then follows the

@@ -19,7 +19,6 @@ HDF5 file through the recorder. `Session` composes the parts, each usable on its
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -252,12 +251,7 @@ class Session:
             )
         if self.on_connected is not None:
             self.on_connected(self)
-        fan.publish_event("identity", json.dumps(devices.identity(), default=str))
-        s = cfg["safety"]
-        fan.publish_event(
-            "limits",
-            json.dumps({k: s[k] for k in ("force_limit_n", "estimate_limit_n", "predict_limit_n")}),
-        )
+        self.procedure.publish_session_markers()
         self.fanout.wait_streams(5.0, wrench=self.has_sensor)
         if self.require_estimates:
             self._wait_estimates(float(cfg["session"]["estimate_wait_s"]))
@@ -305,6 +299,10 @@ class Session:
                     self.cfg, self.devices, self.safety, self.calibrate, self.say, self.fanout
                 )
                 proc.reconfigure(self.cfg, cal["attrs"])
+                from rig.calibrate.report import calibration_lines
+
+                for line in calibration_lines(cal["attrs"]):  # what each file will store
+                    self.say(f"{line}; applied, and stored in each experiment file")
             try:
                 proc.prepare(reference=not self.calibrate)  # a calibration has just referenced
             except Tripped:  # a stop while preparing: the first experiment is stopped by it

@@ -43,3 +43,20 @@ def test_foreign_datagrams_and_refusals_reach_the_summary_summed_over_experiment
     text = _printed(report_sensor_link, results)
     assert "5 datagrams from another source dropped, 1 ICMP refusals" in text
     assert _printed(report_sensor_link, [_result(0, None, sensor={"foreign": 0})]) == ""
+
+
+def test_a_files_calibrations_are_one_line_each_for_rig_inspect_and_the_session():
+    from rig.calibrate.report import calibration_lines
+
+    lines = calibration_lines({
+        "latency": {"date_utc": "2026-12-22T10:00:00+00:00", "latency_offset_ns": -3961000,
+                    "lag_ms": 3.961234, "r2": 0.9987, "volumes": 480},
+        "tool": {"date_utc": "2026-12-22T09:58:00+00:00", "mass_kg": 0.0137966,
+                 "com_mm": [1.0, -2.0, -20.0]},
+    })  # fmt: skip
+    assert lines == [
+        "calibration latency (2026-12-22T10:00:00+00:00): latency_offset_ns -3961000, "
+        "lag_ms 3.96123, r2 0.9987, volumes 480",
+        "calibration tool (2026-12-22T09:58:00+00:00): mass_kg 0.0137966, com_mm [1, -2, -20]",
+    ]
+    assert calibration_lines({}) == []

@@ -391,7 +391,9 @@ def test_rig_session_lsl_runs_the_bridge_beside_it_with_identities_and_markers(t
 
     texts = [m[0] for m in marks]
     identity = [m for m in texts if m.startswith("identity: ")]
-    assert len(identity) == 1, texts
+    # at connect, and again as the experiment starts (for a bridge started after the session)
+    assert len(identity) == 2 and identity[0] == identity[1], texts
+    assert sum(m.startswith("limits: ") for m in texts) == 2, texts
     ident = json.loads(identity[0].removeprefix("identity: "))
     assert ident["hexapod"]["idn"] == IDN
     start = [m for m in texts if m.startswith("start: experiment 0 -> ")]

@@ -135,3 +135,22 @@ def plot_surface(fit, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def calibration_lines(calibration: dict) -> list[str]:
+    """One line per calibration applied to the file (`rig session --calibrate`), its values."""
+    lines = []
+    for kind, values in sorted(calibration.items()):
+        if not isinstance(values, dict):
+            continue
+        shown = ", ".join(f"{k} {_short(v)}" for k, v in values.items() if k != "date_utc")
+        lines.append(f"calibration {kind} ({values.get('date_utc', '?')}): {shown}")
+    return lines
+
+
+def _short(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_short(x) for x in v) + "]"
+    return str(v)

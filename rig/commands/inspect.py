@@ -102,6 +102,7 @@ def summarize(path: Path) -> dict[str, Any]:
                 "std_n": float(label.std()) if len(label) else None,
             },
             "counters": e.counters,
+            "calibration": e.calibration,
             "trajectory": e.trajectory,
             "events": [{"t_s": (t - t0) / 1e9, "kind": k, "detail": d} for t, k, d in e.events],
         }
@@ -159,6 +160,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         c.print(f"labels: none valid ({lb['invalid']} invalid)")
     c.print(f"peak tip force: {s['peak_tip_force_n']:.4f} N   duration {s['duration_s']:.2f} s")
+    from rig.calibrate.report import calibration_lines
+
+    for line in calibration_lines(s["calibration"]):
+        c.print(line, markup=False, soft_wrap=True)
     ev = s["events"]
     c.print(f"events ({len(ev)}):")
     for e in ev[: args.events]:
