@@ -5,6 +5,7 @@ absolute errors on the same labelled frames; the regression plot with the residu
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -59,15 +60,22 @@ def wilcoxon(err_a: np.ndarray, err_b: np.ndarray) -> dict:
 
 
 def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu",
-                cache_dir=None, loaded=None) -> dict:  # fmt: skip
+                cache_dir=None, loaded=None, log=None) -> dict:  # fmt: skip
     """{(experiment, frame): (target, prediction)} of a checkpoint over the experiments in data.
     `loaded`: the (model, checkpoint dict) of `inference.checkpoint.load_model`, when read."""
     from inference.checkpoint import load_model
     from inference.data import ForceDataset, Preprocessing, find_experiments
 
+    say = log or (lambda text: None)
     model, ckpt = loaded if loaded is not None else load_model(checkpoint, device)
-    ds = ForceDataset(find_experiments(data), ckpt["representation"], ckpt["p"], ckpt["f"],
+    files = find_experiments(data)
+    t0 = time.monotonic()
+    say(f"{checkpoint}: {ckpt['model']} over {len(files)} experiment(s): reading and "
+        f"preprocessing their volumes ({ckpt['representation']}; cached for the next run)")  # fmt: skip
+    ds = ForceDataset(files, ckpt["representation"], ckpt["p"], ckpt["f"],
                       Preprocessing(**ckpt["preprocessing"]), cache_dir)  # fmt: skip
+    say(f"{checkpoint}: estimating {len(ds)} windows on {device} "
+        f"({time.monotonic() - t0:.1f} s so far)")  # fmt: skip
     if getattr(model, "stateful", False):  # as the estimator runs it (inference.sequences)
         from inference.sequences import predict_stream
 
@@ -75,12 +83,14 @@ def predictions(checkpoint: str | Path, data: Sequence[str], device: str = "cpu"
     else:
         y, yhat = predict(model, ds, device)
         keys = [ds.key(i) for i in range(len(ds))]
+    say(f"{checkpoint}: done in {time.monotonic() - t0:.1f} s")
     return {"checkpoint": str(checkpoint), "model": ckpt["model"], "p": ckpt["p"],
             "f": ckpt["f"], "representation": ckpt["representation"],
             "keys": keys, "y": y, "yhat": yhat}  # fmt: skip
 
 
-def evaluate(checkpoint, data, compare=None, plots=None, device="cpu", cache_dir=None) -> dict:
+def evaluate(checkpoint, data, compare=None, plots=None, device="cpu", cache_dir=None,
+             log=None) -> dict:  # fmt: skip
     """The report: metrics of `checkpoint` (and of `compare`, with the Wilcoxon test on the frames
     both models labelled) over the experiments in `data`; plots written under `plots`. Both
     checkpoints are read (and refused, `inference.checkpoint.CheckpointError`) before any data."""
@@ -88,7 +98,8 @@ def evaluate(checkpoint, data, compare=None, plots=None, device="cpu", cache_dir
 
     paths = [checkpoint] if compare is None else [checkpoint, compare]
     loaded = [load_model(p, device) for p in paths]
-    runs = [predictions(p, data, device, cache_dir, m) for p, m in zip(paths, loaded, strict=True)]
+    runs = [predictions(p, data, device, cache_dir, m, log)
+            for p, m in zip(paths, loaded, strict=True)]  # fmt: skip
     report: dict = {"data": [str(d) for d in data], "models": []}
     for run in runs:
         report["models"].append({k: run[k] for k in ("checkpoint", "model", "p", "f",

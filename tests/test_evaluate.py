@@ -60,7 +60,10 @@ def test_cli_writes_markdown_json_and_plots_and_compares_two_checkpoints(trained
     rc = main(["evaluate", "--checkpoint", str(strong), "--data", str(root / "data" / "exp-002.h5"),
                "--compare", str(weak), "--plots", str(plots)])  # fmt: skip
     assert rc == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    # it ran tens of seconds with no output: progress goes to stderr, the report stays on stdout
+    assert f"{strong}: estimating " in captured.err and f"{weak}: done in " in captured.err
     assert "| resnet2d-s | m60.pt | 30 |" in printed and "Wilcoxon" in printed
     report = json.loads((plots / "evaluation.json").read_text())
     assert [m["checkpoint"][-6:] for m in report["models"]] == ["m60.pt", "/m2.pt"]

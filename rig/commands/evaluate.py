@@ -23,12 +23,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from inference.evaluate import evaluate, to_markdown, write_report
-
     # a file that is not one of our checkpoints raises inference.checkpoint.CheckpointError
     # (nothing in it runs) before any data is read; rig.cli prints it as one line, exit status 3
+    import sys
+
+    from inference.evaluate import evaluate, to_markdown, write_report
+
+    # progress on stderr: reading and preprocessing the volumes takes tens of seconds, and the
+    # report on stdout stays what a script reads
     report = evaluate(args.checkpoint, args.data, args.compare, args.plots, args.device,
-                      args.cache_dir)  # fmt: skip
+                      args.cache_dir, log=lambda text: print(text, file=sys.stderr, flush=True))  # fmt: skip
     print(to_markdown(report), end="")
     stem = args.out or (Path(args.plots) / "evaluation" if args.plots else None)
     if stem is not None:
