@@ -249,11 +249,14 @@ def sweep(rig: CalibrationRig, seq: list[tuple[str, np.ndarray]]) -> ToolSweep:
     """Visit every pose, settle, average (the drift is fitted from the reference visits)."""
     avg_s = float(rig.cfg["calibrate"]["average_s"])
     got: list[Averaged] = []
-    for what, pose in seq:
+    for k, (what, pose) in enumerate(seq, 1):
         rig.move(pose, f"calibrate tool {what}")
         rig.settle()
         got.append(rig.average(avg_s))
         rig.procedure.check_latch("calibrate tool")
+        # the sweep takes a minute or two: say where it is (a silent command looks hung)
+        rig.log(f"calibrate tool: pose {k}/{len(seq)} ({what}, U V W "
+                f"{np.round(pose[3:6], 2).tolist()} deg) averaged over {avg_s:g} s")  # fmt: skip
     sample_std = np.median(np.array([g.std for g in got]), axis=0)
     n = float(np.median([g.n for g in got]))
     return ToolSweep(
