@@ -61,14 +61,17 @@ class IndentationCheck:
     does not answer the indentation: implausible. Two signatures, over that window:
 
     - the force's median stays below `floor_n` (a sensor zeroed once, at rest);
-    - the tip travels at least TRAVEL_MM deeper or shallower while the force, fitted as a line
-      against the depth, changes by less than `floor_n` per TRAVEL_MM (a sensor re-zeroed again
-      and again reads a constant: its old tare's offset, which can look like a real force). Any
-      tissue this rig pushes answers 0.3 mm of travel at 1 mm depth with tens of mN.
+    - the tip travels at least TRAVEL_MM deeper or shallower while the force neither spreads
+      (its interdecile range) nor changes along a line fitted against the depth by `floor_n`
+      per TRAVEL_MM (a sensor re-zeroed again and again reads a constant: its old tare's
+      offset, which can look like a real force). Any tissue this rig pushes answers 0.3 mm of
+      travel at 1 mm depth with tens of mN.
 
-    Fits and medians, not a window's extremes: one sample's noise (a few mN per axis on a
+    Robust statistics, not a window's extremes: one sample's noise (a few mN per axis on a
     Nano43) must neither hide a dead reading nor fake one, and the max-min swing of a window of
-    noise alone reaches the floor often enough to miss a re-zeroed box now and then.
+    noise alone reaches the floor often enough to miss a re-zeroed box now and then. The fit
+    alone is not enough either: at a turnaround the force of a viscoelastic tissue leads its
+    depth, the line explains little, yet the force spreads over tens of mN.
 
     Only fresh force readings count: a pose sampled while the wrench stream has not moved on
     (a stall, judged by the stale-stream watchdog) restarts the window. update() returns the
@@ -118,13 +121,19 @@ class IndentationCheck:
         travel = float(depths.max() - depths.min())
         if travel < self.TRAVEL_MM:
             return None
+        # the force's spread without its tails (the interdecile range: a noise spike is not a
+        # change), and the change a line through force against depth explains
+        spread = float(np.subtract(*np.percentile(forces, [90, 10])))
         d = depths - depths.mean()
         slope = float(d @ (forces - forces.mean()) / (d @ d))  # least squares, N per mm
         answered = abs(slope) * self.TRAVEL_MM
-        if answered >= self.floor_n:
+        # both must be small: at a turnaround a viscoelastic tissue's force leads its depth and
+        # the line fits it badly, but the force still spreads over tens of mN
+        if spread >= self.floor_n or answered >= self.floor_n:
             return None
-        return (f"|F_tip| changing by {answered:.4f} N per {self.TRAVEL_MM:g} mm "
-                f"(< {self.floor_n:g} N) while the tip travelled {travel:.3f} mm")  # fmt: skip
+        return (f"|F_tip| spreading by {spread:.4f} N and changing by {answered:.4f} N per "
+                f"{self.TRAVEL_MM:g} mm (< {self.floor_n:g} N) while the tip travelled "
+                f"{travel:.3f} mm")  # fmt: skip
 
 
 class DepthGuard:

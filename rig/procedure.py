@@ -96,7 +96,7 @@ def disk_plan(cfg: Config, plans: list[ExperimentPlan], has_sensor: bool) -> str
     total = sum(rate * (p.duration_s + 2.0) for p in plans)  # (2 s: the stop and the drain)
     compression = cfg["recorder"]["compression"]
     return (f"disk: about {total / 1e6:,.0f} MB for {len(plans)} experiment(s), "
-            f"{rate / 1e6:.1f} MB/s while recording ([recorder] compression = "
+            f"{rate / 1e6:.1f} MB/s while recording (recorder.compression = "
             f"{compression!r})")  # fmt: skip
 
 

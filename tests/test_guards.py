@@ -75,6 +75,22 @@ def test_a_re_zeroed_reading_is_caught_through_sensor_noise_and_noisy_tissue_is_
         assert tissue is None, (trial, tissue)
 
 
+def test_a_viscoelastic_turnaround_whose_force_leads_its_depth_is_not_implausible():
+    """At the bottom of a 0.42 Hz sine the phantom's force peaks before its depth does: a line
+    through force against depth explains little there, but the force spreads over tens of mN.
+    (The fit alone stopped sessions on the mock this way.)"""
+    rng = np.random.default_rng(3)
+    ms, w = 1_000_000, 2 * math.pi * 0.42
+    for lead_s in (0.1, 0.2, 0.3):
+        check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.3)
+        for i in range(200):  # 8 s of 40 ms poses, several turnarounds
+            t = 0.04 * i
+            depth = 1.8 + 0.8 * math.sin(w * t)
+            force = 0.3 * (1.8 + 0.8 * math.sin(w * (t + lead_s))) ** 1.4
+            noisy = force + float(rng.normal(0.0, 0.004))
+            assert check.update(40 * ms * i, depth, noisy, i) is None, (lead_s, t)
+
+
 def test_a_tissue_that_answers_the_travel_and_a_stalled_reading_are_not_implausible():
     check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.4)
     ms = 1_000_000

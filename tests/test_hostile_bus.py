@@ -479,10 +479,11 @@ def test_rig_serve_survives_hostile_volumes_and_reports_the_rejects(tmp_path):
         if est_sub is not None:
             est_sub.close()
         pub.close()
-    assert rc == 0, lines
+    assert rc == 130, lines  # stopped by its SIGINT, as a Ctrl-C
     status = [ln for ln in lines if ln.startswith("serve [")]
     assert any("rejected 20 (" in ln for ln in status), status
-    final = ast.literal_eval(lines[-1].removeprefix("rig serve: "))
+    stats = [ln for ln in lines if ln.startswith("rig serve: {")]
+    final = ast.literal_eval(stats[-1].removeprefix("rig serve: "))
     want: dict[str, int] = {}
     for _, _, reason in SERVE_HOSTILE * 2:
         want[reason] = want.get(reason, 0) + 1
