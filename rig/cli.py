@@ -57,6 +57,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("rig.commands.calibrate", "calibrate the tool, the surface or the OCT latency"),
     "export": ("rig.commands.export", "export a checkpoint as ONNX or TorchScript"),
     "study": ("rig.commands.study", "compare models across folds and seeds (the paper's table)"),
+    "doctor": ("rig.commands.doctor", "check each configured device without moving anything"),
 }
 
 OK, FAILURE, USAGE, BAD_FILE, DEVICE, INTERRUPTED = 0, 1, 2, 3, 4, 130
