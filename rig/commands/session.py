@@ -436,19 +436,10 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
         guard.stop = session.stop_for_signal  # from here on a signal trips the session's latch
         if control is not None:
             control.get_latch = lambda: session.latch  # the display's STOP: the session's latch
-        limit = cfg["safety"]["force_limit_n"]
-
-        def progress(plan: ExperimentPlan) -> Progress | None:
-            if opts.quiet:
-                return None
-            return (
-                Progress(console, plan, limit)
-                if console.is_terminal
-                else PlainProgress(console, plan, limit)
-            )
-
         try:
-            results = session.run(progress)
+            results = session.run(
+                progress_factory(console, opts.quiet, cfg["safety"]["force_limit_n"])
+            )
         except LslStartError as e:  # before any motion: refused, not aborted
             results = session.results
             lsl_error = str(e)
@@ -475,6 +466,18 @@ def _run_session(opts: SessionOptions, console: Console, guard: SignalStop) -> i
             console, opts, cfg, out_dir, results, failures, failure, interrupted, guard.signum
         )
     return guard.exit_status if rc == 0 and guard.signum is not None else rc
+
+
+def progress_factory(console: Console, quiet: bool, limit: float):
+    """Each experiment's progress: a bar at a terminal, whole lines in a log, none when quiet."""
+
+    def progress(plan: ExperimentPlan) -> Progress | PlainProgress | None:
+        if quiet:
+            return None
+        kind = Progress if console.is_terminal else PlainProgress
+        return kind(console, plan, limit)
+
+    return progress
 
 
 def _start_mock(mock: MockChild, opts: SessionOptions, cfg, console: Console):
