@@ -234,23 +234,27 @@ def test_display_refuses_a_bus_endpoint_flag_that_is_not_an_endpoint(tmp_path):
 # --- Ctrl-C -----------------------------------------------------------------------------------
 
 
-def test_ctrl_c_ends_a_command_with_130_and_no_traceback(tmp_path):
+def _ctrl_c(args: list[str], ready_prefix: str, cwd: Path) -> tuple[int, str]:
+    """Start `rig ARGS`, wait for its ready line, send SIGINT: (exit status, stderr)."""
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    p = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "display", "--port", "0", "--no-estimates",
-         "--bus", "tcp://127.0.0.1:1"],
-        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=cwd, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         ready = p.stdout.readline()
-        assert ready.startswith("rig display: http://127.0.0.1:"), ready
+        assert ready.startswith(ready_prefix), ready
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    assert p.returncode == INTERRUPTED, err
+    return p.returncode, err
+
+
+def test_ctrl_c_ends_a_command_with_130_and_no_traceback(tmp_path):
+    rc, err = _ctrl_c(["display", "--port", "0", "--no-estimates", "--bus", "tcp://127.0.0.1:1"],
+                      "rig display: http://127.0.0.1:", tmp_path)  # fmt: skip
+    assert rc == INTERRUPTED, err
     assert "Traceback" not in err and "rig display: interrupted" in err
 
 
@@ -259,21 +263,9 @@ def test_ctrl_c_ends_rig_serve_with_130_its_stats_and_no_traceback(tmp_path):
 
     ckpt = random_checkpoint("resnet2d-s", tmp_path / "r.pt")
     bus_in, bus_out = (f"tcp://127.0.0.1:{free_port()}" for _ in range(2))
-    p = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "serve", "--checkpoint", str(ckpt), "--bus-in", bus_in,
-         "--bus-out", bus_out],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        ready = p.stdout.readline()
-        assert ready.startswith('{"ready": "serve"'), ready
-        p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == INTERRUPTED, err  # it was 0
+    rc, err = _ctrl_c(["serve", "--checkpoint", str(ckpt), "--bus-in", bus_in, "--bus-out",
+                       bus_out], '{"ready": "serve"', tmp_path)  # fmt: skip
+    assert rc == INTERRUPTED, err  # it was 0
     assert "Traceback" not in err and "rig serve: {'model': 'resnet2d-s'" in err
     assert err.rstrip().endswith("rig serve: interrupted")
 
