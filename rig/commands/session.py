@@ -191,17 +191,16 @@ def run(args: argparse.Namespace) -> int:
         first_index=first_index,
     )
     # refused here, before anything connects, binds or is written: one line on stderr
+    if args.estimate is not None and not args.estimate.is_file():
+        raise FileNotFoundError(
+            errno.ENOENT, "no such checkpoint file (--estimate)", str(args.estimate)
+        )
+    load_config(opts)  # a configuration error first (exit 2), then what is wrong with a file
     if args.estimate is not None:
-        if not args.estimate.is_file():
-            raise FileNotFoundError(
-                errno.ENOENT, "no such checkpoint file (--estimate)", str(args.estimate)
-            )
         from inference.archive import check_archive  # no torch here: the estimator's child loads it
 
-        check_archive(
-            args.estimate, require_pickle=True
-        )  # an image or a bomb is exit 3 now, not an aborted session
-    load_config(opts)
+        # an image or a bomb is exit 3 here, not a session that starts and aborts
+        check_archive(args.estimate, require_pickle=True)
     writable_folder(args.out, "--out")
     if args.truth is not None:
         writable_file(args.truth, "--truth")
