@@ -126,7 +126,11 @@ def test_spoofed_records_from_another_source_never_reach_the_client(rig):
             b.send(codec.pack_record(200_000 + i, 1, 0, zero))
             time.sleep(0.002)
         sent = a.sent + b.sent
-    time.sleep(0.1)
+    # the real stream goes on: wait for its records (a loaded host delivers them late), not a
+    # fixed time
+    deadline = time.monotonic() + 10.0
+    while len(seen) <= 300 and time.monotonic() < deadline:
+        time.sleep(0.01)
     s.stop()
     time.sleep(0.05)
     rdt = [r for r, _ in seen]
@@ -135,7 +139,10 @@ def test_spoofed_records_from_another_source_never_reach_the_client(rig):
     assert all(r < 100_000 for r in rdt)
     c = s.counters
     assert sent == 500 and c["foreign"] == 0  # the connected socket: the kernel dropped them
-    assert (c["duplicates"], c["lost"], c["sequence_faults"]) == (0, 0, 0)
+    # a start retried on a loaded host restarts the box's stream: its re-sent records are
+    # duplicates (dropped, counted), from the box itself; none otherwise
+    assert c["duplicates"] == 0 or mock.stats["starts"] > 1, (c, mock.stats)
+    assert (c["lost"], c["sequence_faults"]) == (0, 0)
     assert c["received"] == len(rdt)  # foreign datagrams are not "received" records
 
 
