@@ -66,6 +66,15 @@ class TappedHexapod:
         self.guard: Callable[[np.ndarray], Any] | None = None
         self.pose_check: PoseCheck | None = None
 
+    @property
+    def motion_gate(self) -> Callable[[], bool] | None:
+        """The driver's: True while a MOV may leave (drivers.hexapod.Hexapod.motion_gate)."""
+        return getattr(self.driver, "motion_gate", None)
+
+    @motion_gate.setter
+    def motion_gate(self, gate: Callable[[], bool] | None) -> None:
+        self.driver.motion_gate = gate
+
     def move(self, target: PoseLike) -> None:
         axes = as_axes(target)
         t = self.target.copy()

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.hexapod.errors import MotionRefused
+
 STEP_S = 0.02  # one lease step: POS?, then the next MOV (the platform never waits on a step)
 ARRIVED_MM = 1e-4  # a move shorter than this is one MOV to the goal
 
@@ -62,7 +64,11 @@ def leased_move(
             return pose
         done = 1.0 if length < ARRIVED_MM else float((pose - start) * weight @ delta) / length**2
         ahead = min(1.0, max(0.0, done) + lease / max(length, ARRIVED_MM))
-        hexapod.move((start + ahead * (goal - start)).tolist())
+        try:
+            hexapod.move((start + ahead * (goal - start)).tolist())
+        except MotionRefused:  # the stop came between check() and the write: its error
+            check()
+            raise
         if ahead >= 1.0 and all(hexapod.on_target().values()):
             return np.asarray(tuple(hexapod.position()), float)
         if time.monotonic() > deadline:

@@ -173,6 +173,12 @@ class Procedure:
         if hasattr(self.hexapod, "guard"):  # the session's TappedHexapod
             self.hexapod.guard = self._guard_target
             self.hexapod.pose_check = self._check_indentation
+            # asked under the write lock #24 is written under: no MOV decided before a trip
+            # (the latch read clear) reaches the controller after the trip's #24
+            self.hexapod.motion_gate = self._motion_allowed
+
+    def _motion_allowed(self) -> bool:
+        return not self.latch.is_set()
 
     def _guard_target(self, target: np.ndarray) -> None:
         detail = self.depth_guard.check(target)

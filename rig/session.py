@@ -152,6 +152,7 @@ class Session:
         self.results: list[ExperimentResult] = []
         self._failure: str | None = None
         self._interrupted = False
+        self._plan_now: ExperimentPlan | None = None  # the experiment the loop is in
         self.utc_start = _dt.datetime.now(_dt.UTC).isoformat()
 
     # ------------------------------------------------------------------ the parts, as the tests see them
@@ -307,7 +308,8 @@ class Session:
                 proc.prepare(reference=not self.calibrate)  # a calibration has just referenced
             except Tripped:  # a stop while preparing: the first experiment is stopped by it
                 pass
-            for i, plan in enumerate(self.plans):
+            for plan in self.plans:
+                self._plan_now = plan
                 self.say(f"experiment {plan.index}: {describe(plan)}")
                 progress = progress_factory(plan) if progress_factory else None
                 try:
@@ -323,8 +325,6 @@ class Session:
                 self.results.append(result)
                 self._publish_end(result)
                 if not proc.after(self.decide):
-                    for p in self.plans[i + 1 :]:
-                        self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
                     break
         except KeyboardInterrupt as e:
             self._interrupted = True
@@ -332,21 +332,38 @@ class Session:
             if self.latch is not None:
                 self.latch.trip(*safety.signal_trip(name))
             self._abort_open((self.latch and self.latch.status) or "stopped: operator")
+            self._list_not_run()
         except Exception as e:
             self._failure = self.failure or f"{type(e).__name__}: {e}"
             if self.latch is not None:
                 self.latch.trip(safety.HEXAPOD_ERROR if _is_hexapod(e) else "session error", str(e))
             self._abort_open(f"aborted: {self.failure}")
+            self._list_not_run()
             raise
+        else:
+            self._list_not_run()
         finally:
             self.close()
         return self.results
+
+    def _list_not_run(self) -> None:
+        """Every planned experiment has a result: those the session never began are "not run",
+        however it ended (a stop the operator did not clear, a signal, an error). A session that
+        ended before its first experiment lists none: it says why it never began instead."""
+        if not self.results:
+            return
+        done = {r.index for r in self.results}
+        for p in self.plans:
+            if p.index not in done:
+                self.results.append(ExperimentResult(p.index, None, "not run", plan=p))
 
     def _abort_open(self, status: str) -> None:
         proc = self.procedure
         if proc is not None and proc.recording:
             path = getattr(getattr(self.fanout.recorder, "writer", None), "path", None)
-            result = ExperimentResult(len(self.results), None, status)
+            plan = self._plan_now
+            index = plan.index if plan is not None else len(self.results)
+            result = ExperimentResult(index, path, status, plan=plan)
             proc.finish(result, status)
             self.results.append(result)
             self._publish_end(result, path)

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.hexapod.errors import MotionRefused
+
 AXES = ("X", "Y", "Z", "U", "V", "W")
 
 
@@ -287,6 +289,8 @@ class Executor:
                     b = time.monotonic_ns()
                     meas_t.append((a + b) // 2)
                     meas.append(tuple(p))
+        except MotionRefused:  # the stop came between the check above and the write
+            status = "stopped: stop latch set"
         except Exception as e:  # noqa: BLE001 - returned in the trace for the session to record
             status = f"aborted: {e}"
             error = e

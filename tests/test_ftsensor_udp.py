@@ -20,11 +20,16 @@ from tests._ftsensor_helpers import (
 pytestmark = pytest.mark.timeout(60)
 
 
-def stream(sensor: ForceSensor, seconds: float, settle: float = 0.1) -> list:
+def stream(sensor: ForceSensor, seconds: float, settle: float = 0.1, close: bool = False) -> list:
+    """Stream for `seconds`; with `close`, the receive thread is joined before the queue is read,
+    so the counters and the records returned describe the same datagrams (a record that lands
+    between drain() and a counter read would otherwise be counted but not returned)."""
     sensor.start()
     time.sleep(seconds)
     sensor.stop()
     time.sleep(settle)  # what is in flight arrives
+    if close:
+        sensor.close()
     return sensor.drain()
 
 
@@ -32,7 +37,7 @@ def test_two_seconds_at_500hz_give_1000_records_and_none_lost(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=500.0)
     s = sensor(mock, ready)
-    out = stream(s, 2.4)
+    out = stream(s, 2.4, close=True)
     # host time of each record on the final fitted line: a 2 s window holds 500 Hz * 2 s
     t = [s.clock.predict(x.ft_sequence) for x in out]
     in_window = [x for x, tx in zip(out, t, strict=True) if tx - t[0] < 2_000_000_000]
@@ -49,7 +54,7 @@ def test_lost_count_equals_what_the_mock_dropped_at_5_percent_loss(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=1000.0, loss=0.05, seed=3)
     s = sensor(mock, ready)
-    out = stream(s, 2.0)
+    out = stream(s, 2.0, close=True)
     last = out[-1].rdt_sequence
     dropped_before_last = sum(1 for q in mock.dropped_sequences if q < last)
     assert mock.stats["dropped_records"] > 50
@@ -63,7 +68,7 @@ def test_reordered_and_duplicated_datagrams_are_dropped_and_counted(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=1000.0, reorder=0.05, duplicate=0.05, seed=5)
     s = sensor(mock, ready)
-    out = stream(s, 2.0)
+    out = stream(s, 2.0, close=True)
     seqs = [x.rdt_sequence for x in out]
     c = s.counters
     assert np.all(np.diff(seqs) >= 1)  # handed on once each, in order
@@ -78,7 +83,7 @@ def test_corrupted_datagrams_are_counted_as_malformed_and_ignored(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=1000.0, corrupt=0.05, seed=7)
     s = sensor(mock, ready)
-    out = stream(s, 1.5)
+    out = stream(s, 1.5, close=True)
     assert mock.stats["corrupted"] > 20
     assert s.counters["malformed"] == mock.stats["corrupted"]
     last = out[-1].rdt_sequence
@@ -107,7 +112,7 @@ def test_buffered_mode_delivers_every_record_of_multi_record_datagrams(rig):
     make, sensor = rig
     mock, ready = make(rate_hz=2000.0, buffer_size=8)
     s = sensor(mock, ready, mode="buffered")
-    out = stream(s, 1.0)
+    out = stream(s, 1.0, close=True)
     assert mock.stats["sent_datagrams"] * 8 >= mock.stats["sent_records"] > 1500
     assert [x.rdt_sequence for x in out] == list(range(1, len(out) + 1))
     assert s.counters["lost"] == 0 and len(out) == mock.stats["sent_records"]
@@ -290,7 +295,7 @@ def test_listeners_run_in_the_receive_thread_and_overflow_is_counted(rig):
         seen.append(x.rdt_sequence)
 
     s.add_listener(listener)
-    stream(s, 0.3)
+    stream(s, 0.3, close=True)
     c = s.counters
     assert threads == {"netft-rdt-rx"}
     assert seen == list(range(1, len(seen) + 1)) and len(seen) == c["received"]

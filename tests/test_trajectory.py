@@ -149,3 +149,68 @@ def test_executor_stops_before_the_next_command_when_the_latch_trips(mock_and_he
     assert len(_movs(mock, tripped[0])) <= 1
     assert trace.commanded_t_ns[-1] <= tripped[0]
     assert len(_movs(mock, trace.t0_ns)) == len(trace.commanded_t_ns)
+
+
+class _TripBeforeMove:
+    """The hexapod as a trip can race it: move number `at` has been decided (the executor read
+    the latch clear), then another thread trips the latch and its #24 goes out, then the MOV is
+    written."""
+
+    def __init__(self, hexapod, latch, at: int):
+        self.hexapod, self.latch, self.at, self.moves = hexapod, latch, at, 0
+
+    def move(self, target) -> None:
+        self.moves += 1
+        if self.moves == self.at:
+            t = threading.Thread(target=self.latch.trip, args=("signal", "SIGINT"))
+            t.start()
+            t.join(5.0)
+            assert self.latch.wait_settled(5.0)
+        self.hexapod.move(target)
+
+    def __getattr__(self, name):
+        return getattr(self.hexapod, name)
+
+
+def _mov_after_stop(mock) -> list[str]:
+    texts = [c for _, c in mock.command_log]
+    first_stop = texts.index("#24")
+    return [c for c in texts[first_stop:] if c.startswith(("MOV ", "MVR "))]
+
+
+@pytest.mark.parametrize("gated", [True, False], ids=["gated", "ungated"])
+def test_a_move_decided_before_a_trip_never_reaches_the_controller_after_its_24(
+    mock_and_hexapod, gated
+):
+    """With the latch as the driver's motion gate (what rig.procedure wires), the MOV decided
+    while the latch read clear is refused under the write lock #24 went out under; without the
+    gate the same interleaving puts that MOV after #24 (the race a signal to a session once hit)."""
+    from rig.safety import StopLatch
+
+    mock, hx = mock_and_hexapod
+    latch = StopLatch(hx.stop_now)
+    if gated:
+        hx.motion_gate = lambda: not latch.is_set()
+    tr = sine(START, AXIS, amplitude_mm=1.0, freq_hz=0.5, duration_s=10.0, rate_hz=100.0)
+    hx.move(START)
+    assert wait_on_target(hx)
+    racing = _TripBeforeMove(hx, latch, at=40)
+    trace = Executor(racing, tr, stop=latch, approach=False).run()
+    assert latch.is_set() and racing.moves == 40
+    hx.error()  # a round trip: the controller has logged everything written before it
+    late = _mov_after_stop(mock)
+    if gated:
+        assert late == [], late
+        assert trace.status == "stopped: stop latch set"
+        assert len(trace.commanded_t_ns) == 39  # the refused MOV is not in the trace
+    else:
+        assert len(late) == 1, late  # the race, reproduced: the gate is what closes it
+
+
+def wait_on_target(hx, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(hx.on_target().values()):
+            return True
+        time.sleep(0.01)
+    return False

@@ -16,6 +16,7 @@ _NAMES = {
     "GcsTimeout": "client",
     "HexapodConnectionLost": "client",
     "HexapodError": "client",
+    "MotionRefused": "errors",
     "StopNotDelivered": "client",
     "Hexapod": "driver",
     "Pose": "driver",

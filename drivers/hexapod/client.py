@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 
 from . import codec
-from .errors import HexapodError, ProtocolError
+from .errors import HexapodError, MotionRefused, ProtocolError
 from .transport import (
     DEFAULT_WRITE_TIMEOUT_S,
     ConnectionLost,
@@ -160,9 +160,14 @@ class GcsClient:
             raise HexapodConnectionLost("not connected to the hexapod; call connect() first")
         return self._transport
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes, gate: Callable[[], bool] | None = None) -> None:
         link = self._link()
         with self._wlock:
+            if gate is not None and not gate():  # the lock stop_now() writes #24 under
+                text = codec.command_text(data.rstrip(b"\n"))
+                raise MotionRefused(
+                    f"{text!r} not sent: the motion gate is closed (a stop was decided)"
+                )
             try:
                 link.write(data)
             except ConnectionLost as e:
@@ -280,15 +285,23 @@ class GcsClient:
             return code
 
     # ------------------------------------------------------------------ exchanges
-    def command(self, data: bytes, check: bool | None = None, expect: int = 0) -> None:
+    def command(
+        self,
+        data: bytes,
+        check: bool | None = None,
+        expect: int = 0,
+        gate: Callable[[], bool] | None = None,
+    ) -> None:
         """Send a command with no answer, then ERR? (unless check=False).
 
         `expect` is an error the command is known to set (10 for STP and HLT) and is not raised.
+        `gate()` (a motion command's) is asked under the write lock, just before the bytes leave:
+        False raises MotionRefused and nothing is written.
         """
         text = codec.command_text(data.rstrip(b"\n"))
         with self._qlock:
             self._drain()
-            self._write(data)
+            self._write(data, gate)
             self.counters["commands"] += 1
             if self.check_errors if check is None else check:
                 code = self._error_code()

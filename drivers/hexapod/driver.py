@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 from . import codec
@@ -106,6 +106,9 @@ class Hexapod:
         self._min = self.config_min
         self._max = self.config_max
         self.info: dict[str, Any] = {}
+        # True while a MOV or MVR may leave; asked under the write lock that also orders #24,
+        # so a move decided just before a stop never follows it (the session's stop latch)
+        self.motion_gate: Callable[[], bool] | None = None
 
     @classmethod
     def from_config(cls, section: Mapping[str, Any]) -> Hexapod:
@@ -242,7 +245,7 @@ class Hexapod:
         axes = as_axes(target)
         self.check(axes)
         self._require_link()
-        self.client.command(codec.encode_pairs("MOV", axes))
+        self.client.command(codec.encode_pairs("MOV", axes), gate=self.motion_gate)
 
     def move_relative(self, delta: PoseLike) -> None:
         """MVR, relative to the last commanded target (MOV?); the result is checked first."""
@@ -251,7 +254,7 @@ class Hexapod:
         current = self.target()._asdict()
         result = {ax: current[ax.lower()] + v for ax, v in d.items()}
         self.check(result)
-        self.client.command(codec.encode_pairs("MVR", d))
+        self.client.command(codec.encode_pairs("MVR", d), gate=self.motion_gate)
 
     def position(self) -> Pose:
         vals = codec.parse_axis_values(self._q("POS?", *AXES), AXES)

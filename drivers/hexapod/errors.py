@@ -17,3 +17,13 @@ class ProtocolError(HexapodError, ValueError):
     Also a ValueError (what it was before the driver had one root), so older callers that catch
     ValueError still do.
     """
+
+
+class MotionRefused(HexapodError):
+    """A MOV or MVR not sent because the caller's motion gate was closed when the write lock was
+    taken: a stop had been decided, and its #24 may already be on the wire.
+
+    The gate is checked under the same lock that orders #24 with every other write, so a move
+    that checked the stop latch a moment before the trip can never reach the controller after
+    the stop. Nothing was written; the controller's state is as the stop left it.
+    """
