@@ -58,6 +58,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("rig.commands.export", "export a checkpoint as ONNX or TorchScript"),
     "study": ("rig.commands.study", "compare models across folds and seeds (the paper's table)"),
     "doctor": ("rig.commands.doctor", "check each configured device without moving anything"),
+    "oct-adapter": ("rig.commands.oct_adapter", "serve the OCT stream from your acquisition code"),
 }
 
 OK, FAILURE, USAGE, BAD_FILE, DEVICE, INTERRUPTED = 0, 1, 2, 3, 4, 130

@@ -46,6 +46,7 @@ except ImportError as e:  # the extra is not installed
     raise ImportError(f"rig.bluesky needs ophyd-async ({e}): {INSTALL_HINT}") from e
 
 from drivers.hexapod.driver import AXES, as_axes
+from drivers.hexapod.errors import MotionRefused
 from rig.bluesky.runtime import LatchTripped, RigRuntime
 from rig.config import Config
 from rig.devices import DeviceLost
@@ -113,11 +114,15 @@ class _Motion:
             if self._stopped:
                 return
             raise MoveStopped(f"move to {axes} stopped before its MOV (#24 sent)")
-        await asyncio.to_thread(hx.move, axes)
+        try:
+            await asyncio.to_thread(hx.move, axes)
+        except MotionRefused:  # the latch tripped between the check above and the write
+            self.rt.check_latch("move")
+            raise
         deadline = time.monotonic() + timeout
         try:
             while True:
-                if self.rt.latch.is_set():  # the MOV may have raced the trip's #24: once more
+                if self.rt.latch.is_set():  # once more (the gate keeps a MOV from following it)
                     await asyncio.to_thread(self.rt.stop_again)
                     self.rt.check_latch("move")
                 if self._stopped is not None:  # and may have raced the stop's #24: once more
