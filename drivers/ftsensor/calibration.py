@@ -319,6 +319,20 @@ def read_http(
 ) -> Calibration:
     """GET /netftapi2.xml within deadline_s in all and at most max_bytes of body (no proxy, no
     redirect: the box serves it itself); timeout bounds each wait within that."""
+    body = read_document(host, port, timeout, deadline_s=deadline_s, max_bytes=max_bytes)
+    return parse_netftapi2(body, f"calibration from http://{host}:{port}/netftapi2.xml")
+
+
+def read_document(
+    host: str,
+    port: int = 80,
+    timeout: float = 2.0,
+    *,
+    deadline_s: float = FETCH_DEADLINE_S,
+    max_bytes: int = MAX_CALIBRATION_DOCUMENT_BYTES,
+) -> bytes:
+    """The body of /netftapi2.xml, under read_http's bounds (`rig doctor --confirm` lists what a
+    box serves in it)."""
     url = f"http://{host}:{port}/netftapi2.xml"
     where = f"calibration from {url}"
     clock = _Clock(deadline_s, timeout)
@@ -332,7 +346,7 @@ def read_http(
         ) from None
     except (OSError, http.client.HTTPException) as e:
         raise FTSensorError(f"calibration: GET {url} failed: {e or type(e).__name__}") from None
-    return parse_netftapi2(body, where)
+    return body
 
 
 def read_tcp(

@@ -308,6 +308,18 @@ class GcsClient:
                 if code != expect:
                     self._check(text, code)
 
+    def probe(self, data: bytes, timeout_s: float) -> bytes | None:
+        """The bytes exactly as given (a partial line, a lone single-character command), then
+        the one answer that completes within timeout_s (none when 0), or None.
+
+        For `rig doctor --confirm`, which asks the controller what the documentation does not
+        settle: no line feed is added, no ERR? follows, and what comes back is not judged.
+        """
+        with self._qlock:
+            self._drain()
+            self._write(data)
+            return self._read_answer(timeout_s, codec.command_text(data)) if timeout_s > 0 else None
+
     def query(
         self, data: bytes, check: bool | None = None, timeout_s: float | None = None
     ) -> bytes:

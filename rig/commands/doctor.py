@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs"),
                         help="where sessions will write (its free space is checked)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="the checks as JSON")
+    from rig.doctor_probes import PROBES
+
+    parser.add_argument("--confirm", metavar="FACT", choices=sorted(PROBES),
+                        help="instead of the checks, the safe probe that settles one fact "
+                             "docs/protocols.md marks unconfirmed: " + ", ".join(sorted(PROBES)))  # fmt: skip
+    parser.add_argument("--dry-run", action="store_true",
+                        help="with --confirm: print what the probe would send, send nothing")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
     if not 0.5 <= args.seconds <= 60:
         raise UsageError(f"--seconds {args.seconds:g}: must be between 0.5 and 60")
     cfg = load(args.config)  # refused here (exit 2)
+    if args.dry_run and not args.confirm:
+        raise UsageError("--dry-run goes with --confirm FACT (the checks only ever query)")
+    if args.confirm and args.json:
+        raise UsageError("--json is for the checks; --confirm prints what the device answered")
     console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 200)
     say = (lambda text: None) if args.json else (lambda text: console.print(text, markup=False))
     with tempfile.TemporaryDirectory(prefix="rig-doctor-") as tmp:
@@ -49,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
             mock = MockChild(args.config, Path(tmp) / "truth.h5")
             cfg = cfg.replace(**config_overrides(mock.start()))
         try:
+            if args.confirm:
+                from rig.doctor_probes import run_probe
+
+                return run_probe(cfg, args.confirm, say, dry_run=args.dry_run)
             checks = run_checks(cfg, args.seconds, args.out, log=say)
         finally:
             if mock is not None:
