@@ -16,7 +16,7 @@ from drivers.hexapod import Hexapod
 from mocks.hexapod import HexapodMock
 from mocks.netft import NetFTMock
 from rig.config import load
-from rig.doctor_probes import PROBES, run_probe
+from rig.doctor.probes import PROBES, run_probe
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -8,6 +8,7 @@ configuration says, 2 for a configuration that does not load.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
 import tempfile
@@ -24,7 +25,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs"),
                         help="where sessions will write (its free space is checked)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="the checks as JSON")
-    from rig.doctor_probes import PROBES
+    parser.add_argument("--estimate", type=Path, metavar="CKPT",
+                        help="also check that this estimator checkpoint loads and makes an "
+                             "estimate from volumes of the configured [oct] shape")  # fmt: skip
+    parser.add_argument("--fragments", type=Path, default=Path("."), metavar="DIR",
+                        help="where rig calibrate wrote its calibrate-*.toml fragments (their age, "
+                             "and whether the config holds them; default: here)")  # fmt: skip
+    from rig.doctor.probes import PROBES
 
     parser.add_argument("--confirm", metavar="FACT", choices=sorted(PROBES),
                         help="instead of the checks, the safe probe that settles one fact "
@@ -47,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = load(args.config)  # refused here (exit 2)
     if args.dry_run and not args.confirm:
         raise UsageError("--dry-run goes with --confirm FACT (the checks only ever query)")
+    if args.estimate is not None and not args.estimate.is_file():
+        raise FileNotFoundError(
+            errno.ENOENT, "no such checkpoint file (--estimate)", str(args.estimate)
+        )
     if args.confirm and args.json:
         raise UsageError("--json is for the checks; --confirm prints what the device answered")
     console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 200)
@@ -61,10 +72,11 @@ def run(args: argparse.Namespace) -> int:
             cfg = cfg.replace(**config_overrides(mock.start()))
         try:
             if args.confirm:
-                from rig.doctor_probes import run_probe
+                from rig.doctor.probes import run_probe
 
                 return run_probe(cfg, args.confirm, say, dry_run=args.dry_run)
-            checks = run_checks(cfg, args.seconds, args.out, log=say)
+            checks = run_checks(cfg, args.seconds, args.out, log=say, estimate=args.estimate,
+                                fragments=args.fragments)  # fmt: skip
         finally:
             if mock is not None:
                 mock.close()

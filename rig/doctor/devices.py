@@ -1,4 +1,4 @@
-"""`rig doctor`: is each device there, and is it what the configuration says? Nothing moves.
+"""`rig doctor`'s device and host checks: is each device there, and what the config says? Nothing moves.
 
 A lab's first day is spent on questions a session cannot answer: which firmware answers, whether
 the Net F/T box really streams at its rate, whether its two calibration answers agree, whether
@@ -8,8 +8,7 @@ missing device never hides the others), reads or listens for a few seconds, and 
 `*IDN?` and the other identification queries, `FRF?`, `TMN?`/`TMX?`, `VEL?`, `ERR?` (reading it
 clears the controller's error code). No `MOV`, `FRF`, `SVO` or `VLS`.
 
-    run_checks(cfg, seconds=3.0, out_dir="runs") -> list[Check]
-    failed(checks) -> the checks whose verdict is FAIL (rig doctor exits 4 when there are any)
+    run_checks(cfg, seconds=3.0, out_dir="runs", estimate=None, fragments=".") -> list[Check]
 """
 
 from __future__ import annotations
@@ -17,52 +16,24 @@ from __future__ import annotations
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from rig.config import Config
+from rig.doctor.rows import FAIL, OK, WARN, Check, Rows, why
 
-OK, WARN, FAIL = "ok", "warn", "FAIL"
 RATE_TOLERANCE = 0.03  # a stream's measured rate within 3 % of the configured one
 WARM_UP_S = 1.0  # a stream's first second (its start, the clock fit settling) is not measured
 DRIFT_PPM_WARN = 200.0  # a crystal is tens of ppm; more says the rate setting is wrong
 
 
-@dataclass(frozen=True)
-class Check:
-    device: str
-    check: str
-    measured: str
-    expected: str
-    verdict: str  # OK, WARN or FAIL
-    fix: str = ""
-
-    def as_dict(self) -> dict[str, str]:
-        return asdict(self)
-
-
-class _Rows(list):
-    def add(self, device: str, check: str, measured: Any, expected: Any, verdict: str | bool,
-            fix: str = "") -> None:  # fmt: skip
-        if isinstance(verdict, bool):
-            verdict = OK if verdict else FAIL
-        self.append(Check(device, check, str(measured), str(expected), verdict,
-                          fix if verdict != OK else ""))  # fmt: skip
-
-
-def _why(e: BaseException) -> str:
-    return f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"
-
-
-def failed(checks: list[Check]) -> list[Check]:
-    return [c for c in checks if c.verdict == FAIL]
-
-
 def run_checks(cfg: Config, seconds: float = 3.0, out_dir: str | Path = "runs",
-               log: Callable[[str], Any] | None = None) -> list[Check]:  # fmt: skip
+               log: Callable[[str], Any] | None = None, estimate: Path | None = None,
+               fragments: str | Path = ".") -> list[Check]:  # fmt: skip
+    from rig.doctor.setup import estimator_rows, fragment_rows
+
     say = log or (lambda text: None)
-    rows = _Rows()
+    rows = Rows()
     for name, fn in (("hexapod", _hexapod), ("ftsensor", _ftsensor), ("oct", _oct)):
         if name == "ftsensor" and not cfg["session"]["force_sensor"]:
             rows.add("ftsensor", "present", "session.force_sensor = false", "-", WARN,
@@ -72,13 +43,20 @@ def run_checks(cfg: Config, seconds: float = 3.0, out_dir: str | Path = "runs",
         try:
             fn(cfg, rows, seconds)
         except Exception as e:  # a check that breaks is a failed check, never a traceback
-            rows.add(name, "checks", _why(e), "no error", FAIL, "see the message")
+            rows.add(name, "checks", why(e), "no error", FAIL, "see the message")
     _host(cfg, rows, Path(out_dir))
+    fragment_rows(cfg, rows, Path(fragments))
+    if estimate is not None:
+        say(f"doctor: checking the estimator {estimate}")
+        try:
+            estimator_rows(cfg, rows, Path(estimate))
+        except Exception as e:
+            rows.add("estimator", "checks", why(e), "no error", FAIL, "see the message")
     return list(rows)
 
 
 # ------------------------------------------------------------------------------------ hexapod
-def _hexapod(cfg: Config, rows: _Rows, seconds: float) -> None:
+def _hexapod(cfg: Config, rows: Rows, seconds: float) -> None:
     from drivers.hexapod import Hexapod
 
     h = cfg["hexapod"]
@@ -86,7 +64,7 @@ def _hexapod(cfg: Config, rows: _Rows, seconds: float) -> None:
     try:
         info = hx.connect()
     except Exception as e:
-        rows.add("hexapod", "connect", _why(e), h["url"], FAIL,
+        rows.add("hexapod", "connect", why(e), h["url"], FAIL,
                  "is the controller on and reachable, and is hexapod.url its address?")  # fmt: skip
         return
     try:
@@ -120,9 +98,10 @@ def _hexapod(cfg: Config, rows: _Rows, seconds: float) -> None:
 
 
 # ------------------------------------------------------------------------------------ Net F/T
-def _ftsensor(cfg: Config, rows: _Rows, seconds: float) -> None:
+def _ftsensor(cfg: Config, rows: Rows, seconds: float) -> None:
     from drivers.ftsensor import ForceSensor
     from drivers.ftsensor.calibration import Calibration, load
+    from rig.doctor.setup import full_scale_rows
 
     ft = cfg["ftsensor"]
     if ft["transport"] == "udp":
@@ -135,7 +114,7 @@ def _ftsensor(cfg: Config, rows: _Rows, seconds: float) -> None:
             c = got[how]
             used = ft["calibration"] == how
             rows.add("ftsensor", f"calibration over {how.upper()}",
-                     _why(c) if isinstance(c, Exception) else
+                     why(c) if isinstance(c, Exception) else
                      f"{c.counts_per_force:g} counts/{c.force_unit}, "
                      f"{c.counts_per_torque:g} counts/{c.torque_unit}",
                      "readable" + (" (ftsensor.calibration uses it)" if used else ""),
@@ -154,10 +133,13 @@ def _ftsensor(cfg: Config, rows: _Rows, seconds: float) -> None:
                      "the same", same,
                      "the box holds two calibrations that disagree: select the sensor's own "
                      "on its web page")  # fmt: skip
+        used = got.get(ft["calibration"])
+        if isinstance(used, Calibration):
+            full_scale_rows(used, rows)
     try:
         sensor = ForceSensor.from_config(ft, stale_periods=cfg["safety"]["wrench_stale_periods"])
     except Exception as e:
-        rows.add("ftsensor", "open", _why(e), f"{ft['host']} ({ft['transport']})", FAIL,
+        rows.add("ftsensor", "open", why(e), f"{ft['host']} ({ft['transport']})", FAIL,
                  "is the box on and reachable, and is ftsensor.host its address?")  # fmt: skip
         return
     try:
@@ -166,7 +148,7 @@ def _ftsensor(cfg: Config, rows: _Rows, seconds: float) -> None:
         sensor.close()
 
 
-def _stream_rows(sensor: Any, ft: Any, rows: _Rows, seconds: float) -> None:
+def _stream_rows(sensor: Any, ft: Any, rows: Rows, seconds: float) -> None:
     sensor.start()
     time.sleep(WARM_UP_S)  # the start's burst and the clock fit's first records: not counted
     before, t0 = dict(sensor.counters), time.monotonic()
@@ -200,7 +182,7 @@ def _stream_rows(sensor: Any, ft: Any, rows: _Rows, seconds: float) -> None:
 
 
 # ------------------------------------------------------------------------------------ OCT
-def _oct(cfg: Config, rows: _Rows, seconds: float) -> None:
+def _oct(cfg: Config, rows: Rows, seconds: float) -> None:
     from drivers.oct import from_config
 
     o = cfg["oct"]
@@ -208,7 +190,7 @@ def _oct(cfg: Config, rows: _Rows, seconds: float) -> None:
     try:
         grabber.open()
     except Exception as e:
-        rows.add("oct", "connect", _why(e), o["url"], FAIL,
+        rows.add("oct", "connect", why(e), o["url"], FAIL,
                  "is the OCT computer's stream adapter running, and is oct.url its address?")  # fmt: skip
         return
     try:
@@ -247,7 +229,7 @@ def _oct(cfg: Config, rows: _Rows, seconds: float) -> None:
 
 
 # ------------------------------------------------------------------------------------ host
-def _host(cfg: Config, rows: _Rows, out_dir: Path) -> None:
+def _host(cfg: Config, rows: Rows, out_dir: Path) -> None:
     from recorder.diskspace import free_bytes
     from rig.procedure import experiment_bytes
 
@@ -273,7 +255,7 @@ def _host(cfg: Config, rows: _Rows, out_dir: Path) -> None:
     _tool_rows(cfg, rows)
 
 
-def _tool_rows(cfg: Config, rows: _Rows) -> None:
+def _tool_rows(cfg: Config, rows: Rows) -> None:
     from rig import settings
 
     defaults = settings.defaults()["tool"]
