@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= runs
 
-.PHONY: install demo test check test-integration lint format bench chromium clean
+.PHONY: install demo test check test-integration lint format bench chromium tmux clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -31,7 +31,11 @@ format: $(STAMP)
 chromium:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; }
 
-test: $(STAMP) lint chromium
+# The `rig jog` test types into the terminal UI through tmux; likewise installed when missing.
+tmux:
+	@command -v tmux >/dev/null 2>&1 || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q tmux; }
+
+test: $(STAMP) lint chromium tmux
 	$(VENV)/bin/python -m pytest -q
 
 # The tiers (docs/testing.md): tests/conftest.py marks every test that starts a process or a
@@ -48,7 +52,7 @@ check: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -m "($(FAST_TIER)) and timing" || rc=$$?; \
 	exit $$rc
 
-test-integration: $(STAMP) chromium
+test-integration: $(STAMP) chromium tmux
 	$(VENV)/bin/python -m pytest -q -m "not ($(FAST_TIER))"
 
 bench: $(STAMP)

@@ -58,6 +58,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("rig.commands.export", "export a checkpoint as ONNX or TorchScript"),
     "study": ("rig.commands.study", "compare models across folds and seeds (the paper's table)"),
     "doctor": ("rig.commands.doctor", "check each configured device without moving anything"),
+    "jog": ("rig.commands.jog", "move the hexapod by hand in small steps (a terminal UI)"),
     "oct-adapter": ("rig.commands.oct_adapter", "serve the OCT stream from your acquisition code"),
 }
 

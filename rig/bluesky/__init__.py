@@ -23,8 +23,8 @@ _NAMES = {
     "RigLatch": "rig.bluesky.devices",
     "RigExperiment": "rig.bluesky.devices",
     "MoveStopped": "rig.bluesky.devices",
-    "LatchTripped": "rig.bluesky.runtime",
-    "RigRuntime": "rig.bluesky.runtime",
+    "LatchTripped": "rig.interactive",
+    "RigRuntime": "rig.interactive",
     "record_experiment": "rig.bluesky.plans",
     "ExperimentNotComplete": "rig.bluesky.plans",
 }

@@ -47,9 +47,9 @@ except ImportError as e:  # the extra is not installed
 
 from drivers.hexapod.driver import AXES, as_axes
 from drivers.hexapod.errors import MotionRefused
-from rig.bluesky.runtime import LatchTripped, RigRuntime
 from rig.config import Config
 from rig.devices import DeviceLost
+from rig.interactive import LatchTripped, RigRuntime
 
 UNITS = ("mm", "mm", "mm", "deg", "deg", "deg")
 POSE_MAX_AGE_S = 0.005  # reads within this share one POS? (a scan reads six axes at once)

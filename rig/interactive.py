@@ -1,9 +1,10 @@
-"""The blocking side of the Bluesky layer: the rig opened as a session opens it, plain threads.
+"""The rig opened as a session opens it, for interactive use: Bluesky and `rig jog`.
 
 `RigRuntime(cfg).open()` composes the same parts as `rig.session.Session.connect()` (devices,
 safety path, fan-out, procedure), then references the hexapod when it is not referenced and tares
-the sensor out of contact. The ophyd-async devices (rig.bluesky.devices) call it through
-`asyncio.to_thread`, so nothing here runs on the RunEngine's loop. It adds no stop path: the
+the sensor out of contact. Its calls block (plain threads): the ophyd-async devices
+(rig.bluesky.devices) call it through `asyncio.to_thread`, so nothing here runs on the
+RunEngine's loop, and `rig jog` (rig.jog) calls it from its key loop. It adds no stop path: the
 latch of `rig.protection.SafetyPath` is the only one, tripped by its own monitors.
 """
 
