@@ -74,10 +74,18 @@ class IndentationCheck:
     depth, the line explains little, yet the force spreads over tens of mN.
 
     Only fresh force readings count: a pose sampled while the wrench stream has not moved on
-    (a stall, judged by the stale-stream watchdog) restarts the window. update() returns the
-    detail of a trip, else None."""
+    (a stall, judged by the stale-stream watchdog) restarts the window.
+
+    Only while the tip is at its deepest: withdrawn by more than WITHDRAWN_MM from the deepest
+    point it reached since it went past `depth_mm`, nothing is judged. A tissue does not follow
+    a needle that withdraws faster than it recovers (no adhesion): its force falls to zero with
+    the tip still a millimetre past the surface found (the mock's phantom does this on a fast
+    sine's way up, and a session stopped on it). And withdrawing is not the motion a blind
+    force limit endangers: pushing deeper, or holding there, is. update() returns the detail of
+    a trip, else None."""
 
     TRAVEL_MM = 0.3
+    WITHDRAWN_MM = 0.05  # well above a hexapod's pose noise (micrometres), well below a step
 
     def __init__(self, depth_mm: float, floor_n: float, hold_s: float):
         self.depth_mm = float(depth_mm)
@@ -85,15 +93,22 @@ class IndentationCheck:
         self.hold_ns = int(float(hold_s) * 1e9)
         self._window: list[tuple[int, float, float]] = []  # (t_ns, depth, force), all deep
         self._last_reading = -1
+        self._deepest = -math.inf  # since the tip last went past depth_mm
         self.count = 0
 
     def reset(self) -> None:
         self._window.clear()
+        self._deepest = -math.inf
 
     def update(self, t_ns: int, depth_mm: float, force_n: float, reading: int) -> str | None:
         """`reading`: the count of force readings so far (unchanged: the force is stale)."""
         fresh, self._last_reading = reading != self._last_reading, reading
-        if not (depth_mm > self.depth_mm) or not fresh:
+        if not (depth_mm > self.depth_mm):
+            self._window.clear()
+            self._deepest = -math.inf
+            return None
+        self._deepest = max(self._deepest, float(depth_mm))
+        if not fresh:
             self._window.clear()
             return None
         force = force_n if force_n == force_n else 0.0  # NaN: no force (the limit trips on it)
@@ -102,7 +117,7 @@ class IndentationCheck:
         while len(w) > 2 and w[-1][0] - w[1][0] >= self.hold_ns:
             w.pop(0)  # keep just over hold_s
         held = w[-1][0] - w[0][0]
-        if held < self.hold_ns:
+        if held < self.hold_ns or depth_mm < self._deepest - self.WITHDRAWN_MM:
             return None
         why = self._implausible(np.array([d for _, d, _ in w]), np.array([f for _, _, f in w]))
         if why is None:

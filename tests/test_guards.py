@@ -91,6 +91,32 @@ def test_a_viscoelastic_turnaround_whose_force_leads_its_depth_is_not_implausibl
             assert check.update(40 * ms * i, depth, noisy, i) is None, (lead_s, t)
 
 
+def test_a_tissue_left_behind_by_a_fast_withdrawal_is_not_implausible_a_dead_sensor_is():
+    """On a fast sine's way up the phantom does not follow the needle (no adhesion): its force
+    is zero with the tip still a millimetre past the surface found. A session stopped on that
+    (`force implausible`, a CI run). Nothing is judged while the tip is withdrawn from its
+    deepest point; a sensor that reads nothing is still caught as the tip goes back down."""
+    ms, w = 1_000_000, 2 * math.pi * 0.54
+    rng = np.random.default_rng(5)
+
+    def depth_at(t: float) -> float:
+        return 0.1 + 1.445 * (1 - math.cos(w * t))  # 0.1 .. 2.99 mm past the surface found
+
+    for trial in range(20):
+        left_behind = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.3)
+        dead = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.3)
+        caught = None
+        for i in range(150):  # 6 s of 40 ms poses: three periods
+            t = 0.04 * i + 0.005 * trial
+            d = depth_at(t)
+            rising = math.sin(w * t) > 0  # deepening
+            force = 0.6 * d**1.3 if rising else max(0.0, 0.6 * d**1.3 - 1.2 * (2.99 - d))
+            noisy = abs(force + float(rng.normal(0.0, 0.004)))
+            assert left_behind.update(40 * ms * i, d, noisy, i) is None, (trial, t, d)
+            caught = caught or dead.update(40 * ms * i, d, abs(float(rng.normal(0, 0.004))), i)
+        assert caught and "below 0.02 N" in caught, trial
+
+
 def test_a_tissue_that_answers_the_travel_and_a_stalled_reading_are_not_implausible():
     check = IndentationCheck(depth_mm=1.0, floor_n=0.02, hold_s=0.4)
     ms = 1_000_000
