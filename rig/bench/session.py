@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help="keep the sessions' files here (default: a temporary folder, removed at the end)",
     )
+    parser.add_argument("--hog", action="store_true",
+                        help="also run the sessions (and the soak) beside a CPU hog: two busy "
+                             "processes at normal priority, ended with the benchmark")  # fmt: skip
     parser.add_argument("--no-baseline", action="store_true", help="skip the session without")
     parser.add_argument("--no-peak", action="store_true", help="skip the matmul peak and FLOPs")
     parser.add_argument(
@@ -355,7 +358,31 @@ def _run(args: argparse.Namespace, out: Path, ctx: dict) -> str:
     if not args.no_compare:
         earlier = serve_alone(ctx, ckpt, args.serve_duration, ("--earlier-path",))
     soak = [run_one(ctx, f"soak-{i:03d}", args.soak_duration, ckpt) for i in range(args.sessions)]
-    return report(args, ctx, ckpt, results, alone, earlier, soak, peak, load0)
+    hogged: list[dict] = []
+    if args.hog:
+        hogged, soak_hog = _beside_a_hog(args, ctx, ckpt)
+        soak = {"": soak, " beside the hog": soak_hog}
+    return report(args, ctx, ckpt, results + hogged, alone, earlier, soak, peak, load0)
+
+
+def _beside_a_hog(args: argparse.Namespace, ctx: dict, ckpt: Path) -> tuple[list, list]:
+    """The baseline and `with` sessions again, and the soak, beside two busy processes; each
+    session id ends in `-hog`. The hog's own limit covers them all with a margin."""
+    from rig.bench.hog import CpuHog
+
+    n = (0 if args.no_baseline else 1) + 1
+    limit = 3.0 * (n * (args.duration + 40.0) + args.sessions * (args.soak_duration + 40.0))
+    out = []
+    with CpuHog(2, limit_s=limit) as hog:
+        if not args.no_baseline:
+            out.append(run_one(ctx, "without-hog", args.duration, None))
+        out.append(run_one(ctx, "with-hog", args.duration, ckpt))
+        soak = [run_one(ctx, f"soak-hog-{i:03d}", args.soak_duration, ckpt)
+                for i in range(args.sessions)]  # fmt: skip
+        if hog.running < hog.processes:
+            raise RuntimeError(f"the hog ended before the sessions did ({hog.running} of "
+                               f"{hog.processes} still running): its limit {limit:g} s was short")  # fmt: skip
+    return out, soak
 
 
 def session_rows(results: list[dict], limits: dict) -> list[str]:
@@ -445,8 +472,10 @@ def report(args, ctx, ckpt, results, alone, earlier, soak, peak, load0) -> str:
         lines.append(_alone_line("earlier (--earlier-path)", earlier))
     lines.append("")
     lines += _budgets(results, alone, peak)
-    if soak:
-        lines += _soak(soak, args, limits)
+    lines += _hog_budgets(results)
+    for label, runs in soak.items() if isinstance(soak, dict) else [("", soak)]:
+        if runs:
+            lines += _soak(runs, args, limits, label)
     lines.append(f"\n1-minute load average at the start: {load0:.2f} on {os.cpu_count()} cores.")
     return "\n".join(lines) + "\n"
 
@@ -509,7 +538,32 @@ def _budgets(results, alone, peak) -> list[str]:
 FORCE_STOP = "stopped: force limit"
 
 
-def _soak(soak: list[dict], args, limits) -> list[str]:
+def _hog_budgets(results: list[dict]) -> list[str]:
+    """Issue #22's budgets for the sessions run beside the hog (`--hog`)."""
+    rows = {r["sid"]: r for r in results if r["sid"].endswith("-hog")}
+    if not rows:
+        return []
+    out = ["Beside the hog (two busy processes at normal priority, `--hog`):", ""]
+    for sid, r in rows.items():
+        if "volumes" not in r:
+            out.append(f"- `{sid}`: recorded nothing ({r['status']}): **NOT met**")
+            continue
+        out.append(f"- `{sid}` ends `{r['status']}`, no stale trip: "
+                   f"{_ok(r['status'] in ('complete', FORCE_STOP))}")  # fmt: skip
+        if r["estimator"]:
+            lat = r["estimate_latency_ms"]
+            share = r["estimated"] / max(1, r["volumes"])
+            out.append(f"- `{sid}` volumes estimated >= 99 %: {_ok(share >= 0.99)} "
+                       f"({100 * share:.1f} %)")  # fmt: skip
+            out.append(f"- `{sid}` p99 <= 33 ms (two volume periods): "
+                       f"{_ok(lat.size > 0 and pct(lat, 99) <= 33.0)} "
+                       f"({pct(lat, 99):.1f} ms)" if lat.size else f"- `{sid}`: no estimate heard")  # fmt: skip
+        out.append(f"- `{sid}` largest wrench gap {r['wrench_gap_max_ms']:.1f} ms "
+                   f"({100 * r['wrench_gap_margin']:.0f} % of the stale limit)")  # fmt: skip
+    return [*out, ""]
+
+
+def _soak(soak: list[dict], args, limits, label: str = "") -> list[str]:
     trips = [r for r in soak if r.get("status") not in ("complete", FORCE_STOP)]
     real = [r for r in soak if r.get("status") == FORCE_STOP]
     gaps = np.concatenate([r["wrench_gaps_ms"] for r in soak if "wrench_gaps_ms" in r] or [[]])
@@ -523,7 +577,7 @@ def _soak(soak: list[dict], args, limits) -> list[str]:
         default=float("nan"),
     )
     out = [
-        f"Soak: {len(soak)} back-to-back sessions of {args.soak_duration:g} s with the "
+        f"Soak{label}: {len(soak)} back-to-back sessions of {args.soak_duration:g} s with the "
         f"estimator: **{len(soak) - len(trips) - len(real)} complete, {len(trips)} false "
         f"trips, {len(real)} real stops (force limit)**"
         + (" (" + "; ".join(f"{r['sid']}: {r.get('status')}" for r in trips) + ")" if trips else "")
