@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import gc
 import hashlib
 import math
 import os
@@ -479,5 +480,10 @@ class _Run:
                   "logdir": str(self.cfg.logdir) if self.writer is not None else None,
                   **self.last_val}  # fmt: skip
         if self.distributed:
+            # the DDP wrapper's reducer holds the process group and its gloo work: let it go
+            # while the interpreter is whole, not at its teardown (where a rank once aborted,
+            # "terminate called without an active exception", in a CI run)
+            self.net = None
+            gc.collect()
             dist.destroy_process_group()
         return result if self.rank == 0 else {}

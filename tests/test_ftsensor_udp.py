@@ -298,8 +298,13 @@ def test_listeners_run_in_the_receive_thread_and_overflow_is_counted(rig):
     stream(s, 0.3, close=True)
     c = s.counters
     assert threads == {"netft-rdt-rx"}
-    assert seen == list(range(1, len(seen) + 1)) and len(seen) == c["received"]
-    assert c["delivered"] == 16 and c["overflow"] == c["received"] - 16 > 100
+    assert seen == list(range(1, len(seen) + 1))
+    # every accepted record reached the listener; the only records not accepted are those a
+    # retried start re-sent (a loaded host's first record can miss the retry's deadline, and
+    # the box restarts rdt_sequence at 1 for every request): duplicates, only then
+    assert len(seen) == c["received"] - c["duplicates"], c
+    assert c["duplicates"] == 0 or mock.stats["starts"] > 1, (c, mock.stats)
+    assert c["delivered"] == 16 and c["overflow"] == len(seen) - 16 > 100
 
 
 def test_dejittered_times_track_the_send_times_under_1ms_jitter_and_1000ppm_drift(rig):

@@ -1,7 +1,7 @@
 """`rig jog` as a person drives it: in tmux (send-keys, capture-pane) against the mock rig. The
 steps go through the armed safety path: a jog into the phantom past the force limit is stopped by
-the limit (`#24` in the mock controller's own log, no MOV after it), a named position is saved,
-and `q` ends it with exit 0."""
+the limit (`#24` in the mock controller's own log, no MOV after it), the operator's clear backs
+the tip out by the retraction, a named position is saved, and `q` ends it with exit 0."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def _finished(text: str) -> int:
     return -1
 
 
-def test_a_jog_into_the_phantom_is_stopped_by_the_force_limit_and_a_position_is_saved(tmp_path):
+def test_a_jog_into_the_phantom_is_stopped_by_the_force_limit_then_cleared_and_retracted(tmp_path):
     cfg = tmp_path / "rig.toml"
     cfg.write_text(tomli_w.dumps({"session": {"approach_speed": 1.0}}))
     truth, positions, done = tmp_path / "truth.h5", tmp_path / "positions.toml", tmp_path / "rc"
@@ -82,6 +82,14 @@ def test_a_jog_into_the_phantom_is_stopped_by_the_force_limit_and_a_position_is_
                 break
         text = tm.screen()
         assert "STOPPED: force limit: |F_tip|" in text, text
+        after_stop = _commands_after_stop(truth)
+        assert not [c for c in after_stop if c.startswith(("MOV ", "MVR "))], after_stop
+        height = _height(text)
+        n = _finished(text)
+        tm.keys("c")  # the operator clears the stop: the tip backs out retract_mm
+        text = tm.wait_for(lambda s: _finished(s) > n, 60)
+        assert "stop cleared by" in text and "latch  clear" in text, text
+        assert _height(text) == pytest.approx(height + 2.0, abs=0.05)  # session.retract_mm
         tm.keys("q")
         deadline = time.monotonic() + 30
         while not done.exists() and time.monotonic() < deadline:
@@ -92,11 +100,28 @@ def test_a_jog_into_the_phantom_is_stopped_by_the_force_limit_and_a_position_is_
     saved = tomllib.loads(positions.read_text())["positions"]["over-phantom"]
     assert saved["above_surface_mm"] == pytest.approx(1.5, abs=1e-3)
     assert len(saved["pose"]) == 6
-    t = open_truth(truth)
-    cmds = list(t["hexapod/command"])
-    assert "#24" in cmds
-    after = cmds[cmds.index("#24") :]
-    assert not [c for c in after if c.startswith(("MOV ", "MVR "))], after  # nothing moved after it
+
+
+def _commands_after_stop(truth: Path, n: int = 5, timeout_s: float = 30.0) -> list[str]:
+    """What the mock controller received after the first #24, once `n` commands have followed
+    it (the screen's POS? polls, 10 a second): the live truth file, read as it is written."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            cmds = list(open_truth(truth)["hexapod/command"])
+        except (OSError, KeyError):  # not flushed yet
+            cmds = []
+        if "#24" in cmds and len(cmds) - cmds.index("#24") > n:
+            return cmds[cmds.index("#24") + 1 :]
+        time.sleep(0.1)
+    raise AssertionError("no #24, or nothing after it, in the mock controller's truth")
+
+
+def _height(text: str) -> float:
+    for line in text.splitlines():
+        if " tip  " in line:
+            return float(line.split(" tip  ", 1)[1].split(" mm", 1)[0])
+    raise AssertionError(f"no tip line on the screen:\n{text}")
 
 
 def test_rig_jog_off_a_terminal_refuses_with_exit_2():
