@@ -82,16 +82,14 @@ class Jog:
         """One key of the jog (the UI's name-entry mode aside)."""
         if k == " ":
             self.stop("SPACE in rig jog")
-        elif k in AXES_KEYS:
+        elif k in AXES_KEYS:  # the step as it is now: a later `]` never resizes this move
             axis, sign = AXES_KEYS[k]
-            self._move(
-                lambda p: _moved(p, axis, sign * self.step_mm),
-                f"{'XYZ'[axis]} {sign * self.step_mm:+g} mm",
-            )
+            d = sign * self.step_mm
+            self._move(lambda p: _moved(p, axis, d), f"{'XYZ'[axis]} {d:+g} mm")
         elif k in NEEDLE_KEYS:
-            sign = NEEDLE_KEYS[k]
-            self._move(lambda p: self._along_needle(p, sign * self.step_mm),
-                       f"{'in' if sign > 0 else 'out'} {self.step_mm:g} mm along the needle")  # fmt: skip
+            d = NEEDLE_KEYS[k] * self.step_mm
+            self._move(lambda p: self._along_needle(p, d),
+                       f"{'in' if d > 0 else 'out'} {abs(d):g} mm along the needle")  # fmt: skip
         elif k == "a":
             self._move(self._approach_pose, "to the approach height above the expected surface")
         elif k == "]":

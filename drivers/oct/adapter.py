@@ -172,6 +172,10 @@ class OCTAdapter:
         """True once the adapter has stopped (closed, or its source failed for good)."""
         return self._stop.wait(timeout)
 
+    def stop(self) -> None:
+        """Ends serving; only sets an event, so a signal handler may call it."""
+        self._stop.set()
+
     def close(self) -> None:
         self._stop.set()
         with self._ready:
@@ -359,7 +363,7 @@ def run(args: argparse.Namespace, log: Callable[[str], Any] = print) -> int:
 
     def on_signal(signum, frame):
         got.append(signum)
-        adapter._stop.set()
+        adapter.stop()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
